@@ -1,0 +1,545 @@
+"""Motion-planned primitive actions (VIMA's action space) on the tabletop world.
+
+`pick_place(pose0, pose1)` (Panda gripper): grasp whatever lies at pose0 top-down with the
+fingers closing along yaw0, carry it at transit height, set it down at pose1 so that it turns
+by yaw1 - yaw0. `push(start, end)` (Panda with a spatula, or a stick): lower the tool at the
+start point and sweep its tip in a straight line to the end point, blade across the stroke.
+
+Both are planned with mplib (screw motions; a checked joint-space line as fall-back) and executed in
+`pd_joint_pos` one control step at a time through the wrapped env, so recording wrappers see
+every low-level action. `PrimitiveActionWrapper` makes one `env.step` one primitive.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import asdict, dataclass, field
+
+import gymnasium as gym
+import mplib
+import numpy as np
+import sapien
+import torch
+from gymnasium import spaces
+from transforms3d.quaternions import mat2quat
+
+from cotd_maniskill.assets.shapes import ALL_SHAPES
+from cotd_maniskill.tabletop_env import REST_QPOS
+from cotd_maniskill.workspace import TRANSIT_HEIGHT
+
+GRIPPER_OPEN = 1.0
+GRIPPER_CLOSED = -1.0
+PICK_DEPTH = 0.015  # TCP this far below an object's top when grasping (mid-height of a 3 cm object)
+PLACE_CLEARANCE = 0.006  # release an object this far above its support
+PUSH_HEIGHT = 0.005  # tool tip height while pushing
+PUSH_SLOWDOWN = 3  # the stroke runs this many times slower than free motion
+GRASP_YAW_OFFSETS = (0.0, np.pi / 2, np.pi / 4, -np.pi / 4)
+TRANSIT_FLOOR = 0.09  # moves between transit poses may leave the straight line but stay above this
+
+
+class Failure(str, enum.Enum):
+    """Why a primitive was not executed (or did not do its job)."""
+
+    OUT_OF_WORKSPACE = "out_of_workspace"
+    UNREACHABLE = "unreachable"
+    PLANNING_FAILED = "planning_failed"
+    GRASP_MISSED = "grasp_missed"
+    WRONG_END_EFFECTOR = "wrong_end_effector"
+
+
+@dataclass
+class PrimitiveResult:
+    executed: bool
+    failure: Failure | None = None
+    detail: str = ""
+    control_steps: int = 0
+    grasp_attempts: int = 0
+    picked: str | None = None
+    extra: dict = field(default_factory=dict)
+
+    def as_info(self) -> dict:
+        d = asdict(self)
+        d["failure"] = None if self.failure is None else self.failure.value
+        return d
+
+
+class PrimitiveFailed(Exception):
+    def __init__(self, failure: Failure, detail: str, **fields):
+        super().__init__(detail)
+        self.failure = failure
+        self.detail = detail
+        self.fields = fields  # more PrimitiveResult fields (grasp_attempts, picked)
+
+
+def top_down_pose(xyz, yaw: float) -> np.ndarray:
+    """[x, y, z, qw, qx, qy, qz] of a TCP pointing straight down whose fingers close along yaw."""
+    closing = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+    approaching = np.array([0.0, 0.0, -1.0])
+    ortho = np.cross(closing, approaching)
+    rot = np.stack([ortho, closing, approaching], axis=1)
+    return np.concatenate([np.asarray(xyz, dtype=np.float64), mat2quat(rot)])
+
+
+def wrap_angle(a: float) -> float:
+    return float((a + np.pi) % (2 * np.pi) - np.pi)
+
+
+class MotionPlanner:
+    """mplib over the env's robot; plans for the 7 arm joints, in the world frame.
+
+    Deterministic: IK starts from fixed seeds (no random restarts) and the fall-backs to a
+    screw motion are chained IK or a joint-space line checked by forward kinematics (no RRT),
+    so the same scene always gives the same trajectory."""
+
+    def __init__(self, base_env):
+        agent = base_env.agent
+        robot = agent.robot
+        self.base_env = base_env
+        self.robot = robot
+        self.planner = mplib.Planner(
+            urdf=agent.urdf_path,
+            srdf=agent.urdf_path.replace(".urdf", ".srdf"),
+            user_link_names=[link.get_name() for link in robot.get_links()],
+            user_joint_names=[j.get_name() for j in robot.get_active_joints()],
+            move_group="panda_hand_tcp",
+        )
+        base = robot.pose.sp
+        self.planner.set_base_pose(np.concatenate([base.p, base.q]))
+        self.arm_idx = np.asarray(self.planner.move_group_joint_indices)
+        self.n_arm = len(self.arm_idx)
+        self.ee_index = self.planner.link_name_2_idx[self.planner.move_group]
+        self.limits = np.asarray(self.planner.joint_limits)[: self.n_arm]
+        rest = np.asarray(REST_QPOS[base_env.robot_uids], dtype=np.float64)
+        # Fixed IK seeds: the rest pose and the rest pose with the wrist turned either way.
+        self.ik_seeds = [rest]
+        for turn in (np.pi / 2, -np.pi / 2):
+            seed = rest.copy()
+            seed[6] = np.clip(seed[6] + turn, *self.limits[6])
+            self.ik_seeds.append(seed)
+
+    def qpos(self) -> np.ndarray:
+        return self.robot.get_qpos()[0].cpu().numpy().astype(np.float64)
+
+    def ik(self, pose: np.ndarray, start_qpos: np.ndarray | None = None) -> np.ndarray | None:
+        """A full joint vector reaching `pose` (world frame), the one closest to the start."""
+        start = self.qpos() if start_qpos is None else start_qpos
+        goal = self.planner.transform_goal_to_wrt_base(pose)
+        solutions = []
+        for seed in [start, *self.ik_seeds]:
+            status, results = self.planner.IK(goal, seed.copy(), n_init_qpos=1)
+            if status == "Success":
+                solutions.extend(results)
+            if solutions and seed is start:
+                break  # the start's own branch: no wrist flip
+        if not solutions:
+            return None
+        return min(solutions, key=lambda q: np.linalg.norm(q[self.arm_idx] - start[self.arm_idx]))
+
+    def joint_margin(self, q: np.ndarray) -> float:
+        """Smallest distance (rad) of an arm joint to its limit."""
+        arm = q[self.arm_idx]
+        return float(np.min(np.minimum(arm - self.limits[:, 0], self.limits[:, 1] - arm)))
+
+    def tcp_position(self, q: np.ndarray) -> np.ndarray:
+        """TCP position in the robot base frame (forward kinematics)."""
+        self.planner.pinocchio_model.compute_forward_kinematics(q)
+        return np.asarray(self.planner.pinocchio_model.get_link_pose(self.ee_index))[:3]
+
+    def plan(self, pose: np.ndarray, slowdown: int = 1, min_height: float | None = None):
+        """Joint positions, one per control step, that take the TCP to `pose`; None if no plan.
+
+        A screw motion (straight line in SE(3)) first; else the same straight line through
+        chained IK solutions, or, if `min_height` is given (moves between transit poses), a
+        straight line in joint space along which the TCP stays above that height."""
+        start = self.qpos()
+        dt = self.base_env.control_timestep / slowdown
+        result = self.planner.plan_screw(pose, start, time_step=dt, wrt_world=True)
+        if result["status"] == "Success":
+            return result["position"]
+        path = self._joint_line(start, pose, min_height) if min_height is not None else self._ik_line(start, pose)
+        return None if path is None else self.planner.TOPP(path, step=dt)[1]
+
+    def _joint_line(self, start: np.ndarray, pose: np.ndarray, min_height: float):
+        """A straight line in joint space to an IK solution, if the TCP stays above min_height."""
+        goal = self.ik(pose, start)
+        if goal is None:
+            return None
+        q0, q1 = start[self.arm_idx], goal[self.arm_idx]
+        path = np.linspace(q0, q1, max(2, int(np.ceil(np.max(np.abs(q1 - q0)) / 0.02)) + 1))
+        full = start.copy()
+        for q in path:
+            full[self.arm_idx] = q
+            if self.tcp_position(full)[2] < min_height:
+                return None
+        return path
+
+    def _ik_line(self, start: np.ndarray, pose: np.ndarray, step: float = 0.01):
+        """The TCP's straight line to `pose` as IK solutions chained every `step` metres
+        (orientation is kept if it does not change, slerped otherwise)."""
+        self.planner.pinocchio_model.compute_forward_kinematics(start)
+        here = np.asarray(self.planner.pinocchio_model.get_link_pose(self.ee_index))
+        goal = self.planner.transform_goal_to_wrt_base(pose)
+        n = max(1, int(np.ceil(np.linalg.norm(goal[:3] - here[:3]) / step)))
+        q = start.copy()
+        path = [start[self.arm_idx]]
+        base_pose = self.planner.robot.get_base_pose()
+        for k in range(1, n + 1):
+            t = k / n
+            quat = _slerp(here[3:], goal[3:], t)
+            target = np.concatenate([(1 - t) * here[:3] + t * goal[:3], quat])
+            # back to the world frame for ik(), which expects world poses
+            world = _base_to_world(target, base_pose)
+            q_next = self.ik(world, q)
+            if q_next is None or np.max(np.abs(q_next[self.arm_idx] - q[self.arm_idx])) > 0.3:
+                return None
+            q = q_next
+            path.append(q[self.arm_idx])
+        return np.asarray(path)
+
+
+def _slerp(q0: np.ndarray, q1: np.ndarray, t: float) -> np.ndarray:
+    q0, q1 = q0 / np.linalg.norm(q0), q1 / np.linalg.norm(q1)
+    dot = float(np.dot(q0, q1))
+    if dot < 0:
+        q1, dot = -q1, -dot
+    if dot > 0.9995:
+        q = q0 + t * (q1 - q0)
+        return q / np.linalg.norm(q)
+    theta = np.arccos(dot)
+    return (np.sin((1 - t) * theta) * q0 + np.sin(t * theta) * q1) / np.sin(theta)
+
+
+def _base_to_world(pose_in_base: np.ndarray, base_pose: np.ndarray) -> np.ndarray:
+    base = sapien.Pose(p=base_pose[:3], q=base_pose[3:])
+    world = base * sapien.Pose(p=pose_in_base[:3], q=pose_in_base[3:])
+    return np.concatenate([world.p, world.q])
+
+
+class PrimitiveExecutor:
+    """Runs primitives on a (possibly wrapped) tabletop env, one control step at a time."""
+
+    def __init__(self, env: gym.Env):
+        self.env = env
+        self.base_env = env.unwrapped
+        if self.base_env.control_mode != "pd_joint_pos":
+            raise ValueError(
+                f"primitives need control_mode='pd_joint_pos', the env has {self.base_env.control_mode!r}"
+            )
+        self.has_gripper = self.base_env.robot_uids == "panda"
+        self.motion = MotionPlanner(self.base_env)
+        self._robot_entities = {link._objs[0].entity for link in self.base_env.agent.robot.links}
+        self.gripper = GRIPPER_OPEN
+        self.steps = 0
+        self.last_step = None
+
+    # ------------------------------------------------------------------ low level
+    def _step(self, arm_qpos: np.ndarray):
+        action = np.asarray(arm_qpos[: self.motion.n_arm], dtype=np.float32)
+        if self.has_gripper:
+            action = np.append(action, np.float32(self.gripper))
+        self.last_step = self.env.step(action)
+        self.steps += 1
+
+    def _follow(self, path: np.ndarray, settle: int = 2):
+        for q in path:
+            self._step(q)
+        for _ in range(settle):
+            self._step(path[-1])
+
+    def _hold(self, n: int):
+        q = self.motion.qpos()
+        for _ in range(n):
+            self._step(q)
+
+    def _move(self, pose: np.ndarray, what: str, transit: bool = False, slowdown: int = 1):
+        """Move the TCP to `pose`: in a straight line, or anyhow above TRANSIT_FLOOR if `transit`."""
+        path = self.motion.plan(pose, slowdown=slowdown, min_height=TRANSIT_FLOOR if transit else None)
+        if path is None:
+            raise PrimitiveFailed(Failure.PLANNING_FAILED, f"no motion plan to {what}")
+        self._follow(path)
+
+    def _set_gripper(self, value: float, steps: int = 6):
+        self.gripper = value
+        self._hold(steps)
+
+    # ------------------------------------------------------------------ scene queries
+    def _raycast_down(self, xy, skip: set, from_z: float = 1.0):
+        """First hit straight down at xy that is not a skipped entity: (z, entity) or (0, None)."""
+        px = self.base_env.scene.px
+        origin = np.array([xy[0], xy[1], from_z], dtype=np.float32)
+        down = np.array([0, 0, -1], dtype=np.float32)
+        for _ in range(16):
+            hit = px.raycast(origin, down, 2.0)
+            if hit is None:
+                return 0.0, None
+            entity = hit.component.entity
+            if entity.name in skip or entity in self._robot_entities:
+                origin = np.array([xy[0], xy[1], hit.position[2] - 1e-4], dtype=np.float32)
+                continue
+            return float(hit.position[2]), entity
+        return 0.0, None
+
+    def _object_at(self, xy):
+        """The topmost movable object under xy: (actor, top z, bottom z) or None."""
+        best = None
+        for actor in self.base_env.scene_objects:
+            if actor.px_body_type != "dynamic":
+                continue
+            lo, hi = _world_aabb(actor)
+            if lo[0] <= xy[0] <= hi[0] and lo[1] <= xy[1] <= hi[1]:
+                d = np.linalg.norm(actor.pose.p[0, :2].cpu().numpy() - np.asarray(xy))
+                key = (round(hi[2], 3), -d)
+                if best is None or key > best[0]:
+                    best = (key, actor, hi[2], lo[2])
+        return None if best is None else best[1:]
+
+    def _check_in_workspace(self, *xys):
+        ws = self.base_env.workspace
+        for xy in xys:
+            if not ws.contains(xy):
+                raise PrimitiveFailed(
+                    Failure.OUT_OF_WORKSPACE,
+                    f"position {np.round(xy, 3).tolist()} is outside the workspace "
+                    f"x [{ws.x_min}, {ws.x_max}], y [{ws.y_min}, {ws.y_max}]",
+                )
+
+    def _chain_margin(self, waypoints: list[tuple]) -> float | None:
+        """Chain IK through (xyz, yaw) waypoints from the current arm pose; the smallest joint
+        margin on the way (a screw motion between them must not run into a limit), or None
+        if a waypoint has no IK solution."""
+        q = self.motion.qpos()
+        margin = np.inf
+        for xyz, yaw in waypoints:
+            q = self.motion.ik(top_down_pose(xyz, yaw), q)
+            if q is None:
+                return None
+            margin = min(margin, self.motion.joint_margin(q))
+        return margin
+
+    def _best_yaws(self, candidates: list[tuple], waypoints_for) -> tuple | None:
+        """The candidate whose waypoints chain with the most room to the joint limits."""
+        scored = [(self._chain_margin(waypoints_for(*c)), c) for c in candidates]
+        scored = [(m, c) for m, c in scored if m is not None]
+        return max(scored, key=lambda mc: mc[0])[1] if scored else None
+
+    # ------------------------------------------------------------------ primitives
+    def run(self, fn, *args) -> PrimitiveResult:
+        start = self.steps
+        try:
+            result = fn(*args)
+        except PrimitiveFailed as err:
+            result = PrimitiveResult(executed=False, failure=err.failure, detail=err.detail, **err.fields)
+        result.control_steps = self.steps - start
+        return result
+
+    def pick_place(self, xy0, yaw0: float, xy1, yaw1: float) -> PrimitiveResult:
+        return self.run(self._pick_place, np.asarray(xy0, float), float(yaw0), np.asarray(xy1, float), float(yaw1))
+
+    def push(self, xy0, xy1) -> PrimitiveResult:
+        """Sweep the tool tip from xy0 to xy1; the blade always faces along the stroke."""
+        return self.run(self._push, np.asarray(xy0, float), np.asarray(xy1, float))
+
+    def _pick_place(self, xy0, yaw0, xy1, yaw1) -> PrimitiveResult:
+        if not self.has_gripper:
+            raise PrimitiveFailed(Failure.WRONG_END_EFFECTOR, "pick_place needs robot_uids='panda'")
+        self._check_in_workspace(xy0, xy1)
+        found = self._object_at(xy0)
+        if found is None:
+            raise PrimitiveFailed(Failure.GRASP_MISSED, f"nothing to pick at {np.round(xy0, 3).tolist()}")
+        actor, top, bottom = found
+        grasp_z = max(top - PICK_DEPTH, bottom + 0.004)
+        support_z, _ = self._raycast_down(xy1, skip={actor.name})
+        place_z = support_z + PLACE_CLEARANCE + (grasp_z - bottom)
+        transit_z = max(TRANSIT_HEIGHT, top + 0.06, place_z + 0.06)
+
+        symmetric_pi = _looks_same_turned_by_pi(self.base_env, actor)
+        delta = yaw1 - yaw0
+        mesh = actor.get_first_collision_mesh(to_world_frame=True)
+
+        def tcp_xys(yaw_pick, yaw_place):
+            # Closing fingers centre the object between them: put the TCP where they will meet
+            # it, and carry that offset (fixed in the gripper frame) to the place pose.
+            shift = _finger_center_shift(mesh, xy0, yaw_pick, grasp_z)
+            return xy0 + shift * _axis(yaw_pick), xy1 + shift * _axis(yaw_place)
+
+        def waypoints(yaw_pick, yaw_place):
+            p0, p1 = tcp_xys(yaw_pick, yaw_place)
+            return [((*p0, transit_z), yaw_pick), ((*p0, grasp_z), yaw_pick), ((*p0, transit_z), yaw_pick),
+                    ((*p1, transit_z), yaw_place), ((*p1, place_z), yaw_place)]
+
+        attempts, reasons = 0, []
+        for offset in GRASP_YAW_OFFSETS:
+            # A parallel gripper grasps the same at yaw and yaw + pi; the place yaw follows the
+            # pick yaw, flipped by pi only for objects that look the same turned by pi.
+            candidates = []
+            for yaw_pick in (wrap_angle(yaw0 + offset), wrap_angle(yaw0 + offset + np.pi)):
+                candidates.append((yaw_pick, wrap_angle(yaw_pick + delta)))
+                if symmetric_pi:
+                    candidates.append((yaw_pick, wrap_angle(yaw_pick + delta + np.pi)))
+            chosen = self._best_yaws(candidates, waypoints)
+            if chosen is None:
+                reasons.append(f"yaw offset {offset:+.2f}: no IK solution")
+                continue
+            yaw_pick, yaw_place = chosen
+            tcp0, tcp1 = tcp_xys(yaw_pick, yaw_place)
+            attempts += 1
+            self._set_gripper(GRIPPER_OPEN, steps=0)
+            self._move(top_down_pose((*tcp0, transit_z), yaw_pick), "above the pick pose", transit=True)
+            self._move(top_down_pose((*tcp0, grasp_z), yaw_pick), "the grasp pose")
+            self._set_gripper(GRIPPER_CLOSED)
+            z_before = float(actor.pose.p[0, 2])
+            self._move(top_down_pose((*tcp0, transit_z), yaw_pick), "lift")
+            lifted = float(actor.pose.p[0, 2]) - z_before > 0.5 * (transit_z - grasp_z)
+            if not (lifted and bool(self.base_env.agent.is_grasping(actor)[0])):
+                reasons.append(f"yaw offset {offset:+.2f}: grasp missed")
+                self._set_gripper(GRIPPER_OPEN)
+                continue
+            try:
+                self._move(top_down_pose((*tcp1, transit_z), yaw_place), "above the place pose", transit=True)
+                self._move(top_down_pose((*tcp1, place_z), yaw_place), "the place pose")
+            except PrimitiveFailed as err:
+                self._put_back(tcp0, grasp_z, transit_z, yaw_pick)
+                err.fields.update(grasp_attempts=attempts, picked=actor.name)
+                raise
+            self._set_gripper(GRIPPER_OPEN)
+            self._move(top_down_pose((*tcp1, transit_z), yaw_place), "retreat")
+            return PrimitiveResult(executed=True, grasp_attempts=attempts, picked=actor.name,
+                                   extra={"yaw_pick": yaw_pick, "yaw_place": yaw_place})
+        failure = Failure.GRASP_MISSED if attempts else Failure.UNREACHABLE
+        raise PrimitiveFailed(failure, "; ".join(reasons), grasp_attempts=attempts)
+
+    def _put_back(self, xy, grasp_z, transit_z, yaw):
+        """After a failed carry, set the object down where it was picked (or drop it here)."""
+        try:
+            self._move(top_down_pose((*xy, transit_z), yaw), "back above the pick pose", transit=True)
+            self._move(top_down_pose((*xy, grasp_z + PLACE_CLEARANCE), yaw), "back to the pick pose")
+        except PrimitiveFailed:
+            pass
+        self._set_gripper(GRIPPER_OPEN)
+        try:
+            self._move(top_down_pose((*xy, transit_z), yaw), "retreat")
+        except PrimitiveFailed:
+            pass
+
+    def _push(self, xy0, xy1) -> PrimitiveResult:
+        if self.has_gripper:
+            raise PrimitiveFailed(
+                Failure.WRONG_END_EFFECTOR, "push needs robot_uids='panda_spatula' or 'panda_stick'"
+            )
+        self._check_in_workspace(xy0, xy1)
+        stroke = xy1 - xy0
+        if float(np.linalg.norm(stroke)) < 1e-3:
+            raise PrimitiveFailed(Failure.UNREACHABLE, "push start and end are the same point")
+        # The blade is wide along the TCP's y axis: turn it across the stroke (either way round).
+        blade_yaw = float(np.arctan2(stroke[1], stroke[0])) + np.pi / 2
+        start = xy0
+
+        def waypoints(yaw):
+            return [((*start, TRANSIT_HEIGHT), yaw), ((*start, PUSH_HEIGHT), yaw), ((*xy1, PUSH_HEIGHT), yaw)]
+
+        chosen = self._best_yaws([(wrap_angle(blade_yaw),), (wrap_angle(blade_yaw + np.pi),)], waypoints)
+        if chosen is None:
+            raise PrimitiveFailed(Failure.UNREACHABLE, "no IK solution along the stroke")
+        path_yaw = chosen[0]
+        self._move(top_down_pose((*start, TRANSIT_HEIGHT), path_yaw), "above the push start", transit=True)
+        self._move(top_down_pose((*start, PUSH_HEIGHT), path_yaw), "the push start")
+        self._move(top_down_pose((*xy1, PUSH_HEIGHT), path_yaw), "the push end", slowdown=PUSH_SLOWDOWN)
+        self._move(top_down_pose((*xy1, TRANSIT_HEIGHT), path_yaw), "retreat")
+        return PrimitiveResult(executed=True)
+
+
+FINGER_HALF_WIDTH = 0.009  # half the width of a Panda finger pad
+
+
+def _axis(yaw: float) -> np.ndarray:
+    return np.array([np.cos(yaw), np.sin(yaw)])
+
+
+def _finger_center_shift(mesh, xy, yaw: float, z: float) -> float:
+    """Where along the closing axis through xy the fingers, closing at height z, meet the
+    object in the middle: the offset from xy of the midpoint of the object's extent within the
+    fingers' strip (0 if the strip misses the mesh)."""
+    d = np.array([*_axis(yaw), 0.0])
+    e = np.array([-d[1], d[0], 0.0])
+    origin = np.array([xy[0], xy[1], z])
+    strip = mesh
+    for plane_origin, normal in (
+        (origin - FINGER_HALF_WIDTH * e, e), (origin + FINGER_HALF_WIDTH * e, -e),
+        (origin - [0, 0, 0.008], np.array([0, 0, 1.0])), (origin + [0, 0, 0.008], np.array([0, 0, -1.0])),
+    ):
+        strip = strip.slice_plane(plane_origin, normal)
+        if strip is None or len(strip.vertices) == 0:
+            return 0.0
+    along = (strip.vertices - origin) @ d
+    return float((along.min() + along.max()) / 2)
+
+
+def _looks_same_turned_by_pi(base_env, actor) -> bool:
+    spec = ALL_SHAPES[base_env.object_info[actor.name].shape]
+    return spec.yaw_symmetry == 0 or spec.yaw_symmetry % 2 == 0
+
+
+def _world_aabb(actor) -> tuple[np.ndarray, np.ndarray]:
+    mesh = actor.get_first_collision_mesh(to_world_frame=True)
+    return mesh.bounds[0], mesh.bounds[1]
+
+
+def primitive_action_space(workspace) -> spaces.Dict:
+    """VIMA's action space: two planar poses, positions in workspace metres and a yaw."""
+    pos = spaces.Box(low=workspace.low.astype(np.float32), high=workspace.high.astype(np.float32))
+    rot = spaces.Box(low=np.float32(-np.pi), high=np.float32(np.pi), shape=(1,))
+    return spaces.Dict(
+        {"pose0_position": pos, "pose0_rotation": rot, "pose1_position": pos, "pose1_rotation": rot}
+    )
+
+
+class PrimitiveActionWrapper(gym.Wrapper):
+    """One `step` = one primitive: `pick_place` for the gripper, `push` for the spatula/stick.
+
+    The action is a dict of `pose0_position` (x, y), `pose0_rotation` (yaw), `pose1_position`,
+    `pose1_rotation` (yaws are ignored by `push`: its blade always faces along the stroke).
+    `info["primitive"]` says whether the primitive executed and, if not, why; it never raises.
+    A primitive refused before moving (outside the workspace, unreachable) leaves the scene as
+    it was; one that failed on the way (no plan, grasp missed) says how many control steps ran."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.action_space = primitive_action_space(env.unwrapped.workspace)
+        self.executor: PrimitiveExecutor | None = None
+        self._last_obs = None
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        if self.executor is None:
+            self.executor = PrimitiveExecutor(self.env)
+        self.executor.gripper = GRIPPER_OPEN
+        self._last_obs = obs
+        return obs, info
+
+    def step(self, action):
+        if self.executor is None:
+            raise RuntimeError("call reset() before step()")
+        missing = [k for k in self.action_space.spaces if k not in action]
+        if missing:
+            raise ValueError(f"primitive action is missing {missing}; expected keys {list(self.action_space.spaces)}")
+        xy0 = np.asarray(action["pose0_position"], dtype=float).reshape(-1)[:2]
+        xy1 = np.asarray(action["pose1_position"], dtype=float).reshape(-1)[:2]
+        yaw0 = float(np.asarray(action["pose0_rotation"]).reshape(-1)[0])
+        yaw1 = float(np.asarray(action["pose1_rotation"]).reshape(-1)[0])
+        ex = self.executor
+        ex.last_step = None
+        if ex.has_gripper:
+            result = ex.pick_place(xy0, yaw0, xy1, yaw1)
+        else:
+            result = ex.push(xy0, xy1)
+        if ex.last_step is None:  # nothing moved: report the current state
+            info = self.env.unwrapped.get_info()
+            obs = self.env.unwrapped.get_obs(info)
+            reward = self.env.unwrapped.get_reward(obs=obs, action=None, info=info)
+            terminated = info.get("success", torch.zeros(1, dtype=torch.bool))
+            truncated = torch.zeros(1, dtype=torch.bool)
+        else:
+            obs, reward, terminated, truncated, info = ex.last_step
+        info = dict(info)
+        info["primitive"] = result.as_info()
+        return obs, reward, terminated, truncated, info
