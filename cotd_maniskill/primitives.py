@@ -155,9 +155,28 @@ class MotionPlanner:
         dt = self.base_env.control_timestep / slowdown
         result = self.planner.plan_screw(pose, start, time_step=dt, wrt_world=True)
         if result["status"] == "Success":
-            return result["position"]
+            return self._land(result["position"], pose, start, dt)
         path = self._joint_line(start, pose, min_height) if min_height is not None else self._ik_line(start, pose)
         return None if path is None else self.planner.TOPP(path, step=dt)[1]
+
+    def _land(self, path: np.ndarray, pose: np.ndarray, start: np.ndarray, dt: float,
+              max_gap: float = 0.3, speed: float = 1.0) -> np.ndarray:
+        """mplib 0.1.1's plan_screw integrates the screw open-loop in 0.1 rad Euler steps and
+        stops up to a few cm from the goal: finish with a short joint line to the IK solution
+        of the goal nearest the path's end (at `speed` rad/s), if there is one within `max_gap`."""
+        end = start.copy()
+        end[self.arm_idx] = path[-1]
+        goal = self.ik(pose, end)
+        if goal is None:
+            return path
+        gap = goal[self.arm_idx] - path[-1]
+        worst = float(np.max(np.abs(gap)))
+        if worst > max_gap:
+            return path
+        n = int(np.ceil(worst / (speed * dt)))
+        if n == 0:
+            return path
+        return np.vstack([path, path[-1] + np.outer(np.arange(1, n + 1) / n, gap)])
 
     def _joint_line(self, start: np.ndarray, pose: np.ndarray, min_height: float):
         """A straight line in joint space to an IK solution, if the TCP stays above min_height."""
@@ -221,6 +240,7 @@ class PrimitiveExecutor:
     def __init__(self, env: gym.Env):
         self.env = env
         self.base_env = env.unwrapped
+        self.robot = self.base_env.agent.robot
         if self.base_env.control_mode != "pd_joint_pos":
             raise ValueError(
                 f"primitives need control_mode='pd_joint_pos', the env has {self.base_env.control_mode!r}"
@@ -499,6 +519,8 @@ class PrimitiveActionWrapper(gym.Wrapper):
     The action is a dict of `pose0_position` (x, y), `pose0_rotation` (yaw), `pose1_position`,
     `pose1_rotation` (yaws are ignored by `push`: its blade always faces along the stroke).
     `info["primitive"]` says whether the primitive executed and, if not, why; it never raises.
+    Every call counts against the task's primitive budget (`max_primitives`, if the env has
+    one): the step that spends it returns truncated=True.
     A primitive refused before moving (outside the workspace, unreachable) leaves the scene as
     it was; one that failed on the way (no plan, grasp missed) says how many control steps ran."""
 
@@ -506,14 +528,20 @@ class PrimitiveActionWrapper(gym.Wrapper):
         super().__init__(env)
         self.action_space = primitive_action_space(env.unwrapped.workspace)
         self.executor: PrimitiveExecutor | None = None
-        self._last_obs = None
+        self.primitive_count = 0
+
+    @property
+    def primitive_budget(self) -> int | None:
+        """Primitives allowed per episode (the task's `max_primitives`), None if unbounded."""
+        return getattr(self.env.unwrapped, "max_primitives", None)
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        if self.executor is None:
+        # A reconfiguring reset rebuilds the robot: the executor must follow it.
+        if self.executor is None or self.executor.robot is not self.env.unwrapped.agent.robot:
             self.executor = PrimitiveExecutor(self.env)
         self.executor.gripper = GRIPPER_OPEN
-        self._last_obs = obs
+        self.primitive_count = 0
         return obs, info
 
     def step(self, action):
@@ -532,14 +560,20 @@ class PrimitiveActionWrapper(gym.Wrapper):
             result = ex.pick_place(xy0, yaw0, xy1, yaw1)
         else:
             result = ex.push(xy0, xy1)
+        self.primitive_count += 1
         if ex.last_step is None:  # nothing moved: report the current state
-            info = self.env.unwrapped.get_info()
-            obs = self.env.unwrapped.get_obs(info)
-            reward = self.env.unwrapped.get_reward(obs=obs, action=None, info=info)
-            terminated = info.get("success", torch.zeros(1, dtype=torch.bool))
-            truncated = torch.zeros(1, dtype=torch.bool)
+            base = self.env.unwrapped
+            info = base.get_info()
+            obs = base.get_obs(info)
+            reward = base.get_reward(obs=obs, action=None, info=info)
+            terminated = info["success"] | info["fail"] if "fail" in info else info["success"]
+            truncated = torch.zeros_like(terminated)
         else:
             obs, reward, terminated, truncated, info = ex.last_step
         info = dict(info)
         info["primitive"] = result.as_info()
+        info["primitive_count"] = self.primitive_count
+        budget = self.primitive_budget
+        if budget is not None and self.primitive_count >= budget:
+            truncated = torch.ones_like(torch.as_tensor(truncated, dtype=torch.bool))
         return obs, reward, terminated, truncated, info

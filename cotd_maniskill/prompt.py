@@ -105,7 +105,8 @@ def render_asset(
     placements: dict[str, tuple[float, float, float]],
     views: Sequence[str] = VIEWS,
 ) -> PromptAsset:
-    """Render the named objects alone at the given (x, y, yaw), every other object hidden.
+    """Render the named objects alone at the given (x, y, yaw), every other object and the
+    robot hidden.
 
     Poses and visibility are restored afterwards; no physics step is taken."""
     base: TabletopEnv = env.unwrapped
@@ -121,7 +122,7 @@ def render_asset(
                 actor.set_pose(base.upright_pose(actor, (x, y), yaw))
             else:
                 set_visible(actor, False)
-        images = base.render_views(views)
+        images = base.render_views(views, hide_robot=True)
     finally:
         for name, actor in actors.items():
             actor.set_pose(saved[name])

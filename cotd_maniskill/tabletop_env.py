@@ -222,22 +222,25 @@ class TabletopEnv(BaseEnv):
         return {}
 
     # ------------------------------------------------------------------ rendering
-    def render_views(self, views: Sequence[str] = VIEWS) -> dict[str, dict[str, np.ndarray]]:
+    def render_views(
+        self, views: Sequence[str] = VIEWS, hide_robot: bool | None = None
+    ) -> dict[str, dict[str, np.ndarray]]:
         """Render the cameras now: {view: {"rgb": (H, W, 3) uint8, "segmentation": (H, W) int32}}.
 
         Works in any obs mode (render only what you store; simulate state-only in between).
-        The robot is left out of the images when `hide_robot` is set."""
+        The robot is left out of the images if `hide_robot` (default: the env's setting)."""
+        hide_robot = self.hide_robot if hide_robot is None else hide_robot
         unknown = [v for v in views if v not in self.scene.sensors]
         if unknown:
             raise ValueError(f"unknown views {unknown}; valid: {sorted(self.scene.sensors)}")
-        if self.hide_robot:
+        if hide_robot:
             set_visible(self.agent.robot, False)
         try:
             self.scene.update_render(update_sensors=True, update_human_render_cameras=False)
             for v in views:
                 self.scene.sensors[v].capture()
         finally:
-            if self.hide_robot:
+            if hide_robot:
                 set_visible(self.agent.robot, True)
         out = {}
         for v in views:
