@@ -53,7 +53,8 @@ def main(argv=None):
 
     t = time.perf_counter()
     before = base.render_views()
-    print(f"two views rendered in {time.perf_counter() - t:.3f} s; objects seen from the top: "
+    print(f"two views rendered in {time.perf_counter() - t:.3f} s (the first render compiles shaders); "
+          f"objects seen from the top: "
           f"{base.objects_in_mask(before['top']['segmentation'])}")
 
     block, bowl = base.scene_objects[0], base.scene_objects[4]

@@ -283,18 +283,27 @@ class PrimitiveExecutor:
         self._hold(steps)
 
     # ------------------------------------------------------------------ scene queries
-    def _raycast_down(self, xy, skip: set, from_z: float = 1.0):
-        """First hit straight down at xy that is not a skipped entity: (z, entity) or (0, None)."""
+    def _raycast_down(self, xy, skip: set, from_z: float | None = None):
+        """First hit straight down at xy that is neither a skipped entity nor the robot:
+        (z, entity) or (0, None).
+
+        The ray starts 1 cm above the highest scene object unless `from_z` is given. The robot's
+        links are skipped; until physics steps after a reset, PhysX still sees them where they
+        were before it, and a ray that starts inside a shape hits it at distance 0."""
         px = self.base_env.scene.px
+        if from_z is None:
+            tops = [_world_aabb(a)[1][2] for a in self.base_env.scene_objects]
+            from_z = max(tops, default=0.0) + 0.01
         origin = np.array([xy[0], xy[1], from_z], dtype=np.float32)
         down = np.array([0, 0, -1], dtype=np.float32)
-        for _ in range(16):
-            hit = px.raycast(origin, down, 2.0)
+        for _ in range(400):
+            hit = px.raycast(origin, down, float(origin[2]) + 1.0)
             if hit is None:
                 return 0.0, None
             entity = hit.component.entity
-            if entity.name in skip or entity in self._robot_entities:
-                origin = np.array([xy[0], xy[1], hit.position[2] - 1e-4], dtype=np.float32)
+            if entity in skip or entity in self._robot_entities:
+                step = 1e-4 if hit.distance > 1e-6 else 5e-4  # from inside a shape: step through it
+                origin = np.array([xy[0], xy[1], min(hit.position[2], origin[2]) - step], dtype=np.float32)
                 continue
             return float(hit.position[2]), entity
         return 0.0, None
@@ -368,7 +377,7 @@ class PrimitiveExecutor:
             raise PrimitiveFailed(Failure.GRASP_MISSED, f"nothing to pick at {np.round(xy0, 3).tolist()}")
         actor, top, bottom = found
         grasp_z = max(top - PICK_DEPTH, bottom + 0.004)
-        support_z, _ = self._raycast_down(xy1, skip={actor.name})
+        support_z, _ = self._raycast_down(xy1, skip=set(actor._objs))
         place_z = support_z + PLACE_CLEARANCE + (grasp_z - bottom)
         transit_z = max(TRANSIT_HEIGHT, top + 0.06, place_z + 0.06)
 
