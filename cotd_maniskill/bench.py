@@ -1,6 +1,6 @@
 """Benchmarks that print figures.
 
-    python -m cotd_maniskill.bench primitives   # wall time per pick_place / push / two-view render
+    python -m cotd_maniskill.bench primitives   # wall time and accuracy of pick_place / push, render time
     python -m cotd_maniskill.bench reach        # IK reachability over the workspace grid
 """
 
@@ -14,7 +14,16 @@ import gymnasium as gym
 import numpy as np
 
 import cotd_maniskill  # noqa: F401  (registers the envs)
-from cotd_maniskill.primitives import MotionPlanner, PrimitiveActionWrapper, top_down_pose
+from cotd_maniskill.assets.shapes import ALL_SHAPES
+from cotd_maniskill.primitives import (
+    MotionPlanner,
+    PrimitiveActionWrapper,
+    object_xy,
+    object_yaw,
+    primitive_action as action,
+    push_stroke,
+    top_down_pose,
+)
 from cotd_maniskill.tabletop_env import ObjectSpec
 from cotd_maniskill.workspace import TRANSIT_HEIGHT, WORKSPACE
 
@@ -32,17 +41,11 @@ def make_primitive_env(robot: str, objects, camera_size: int = 128):
 
 
 def random_target(rng, actor_xy, margin=0.05, min_dist=0.08):
+    """A uniform xy in the workspace shrunk by `margin`, at least `min_dist` from `actor_xy`."""
     while True:
         xy = rng.uniform(WORKSPACE.low + margin, WORKSPACE.high - margin)
         if np.linalg.norm(xy - actor_xy) > min_dist:
             return xy
-
-
-def action(xy0, yaw0, xy1, yaw1):
-    return {
-        "pose0_position": np.asarray(xy0, np.float32), "pose0_rotation": np.float32([yaw0]),
-        "pose1_position": np.asarray(xy1, np.float32), "pose1_rotation": np.float32([yaw1]),
-    }
 
 
 def bench_primitives(n: int, seed: int) -> dict:
@@ -54,13 +57,12 @@ def bench_primitives(n: int, seed: int) -> dict:
     for i in range(n):
         env.reset(seed=seed + i)
         block = env.unwrapped.scene_objects[0]
-        xy0 = block.pose.p[0, :2].cpu().numpy()
-        yaw0 = float(np.arctan2(*(block.pose.to_transformation_matrix()[0, :2, 0].cpu().numpy()[::-1])))
+        xy0, yaw0 = object_xy(block), object_yaw(block)
         xy1 = random_target(rng, xy0)
         t = time.perf_counter()
         _, _, _, _, info = env.step(action(xy0, yaw0, xy1, yaw0))
         times.append(time.perf_counter() - t)
-        err = np.linalg.norm(block.pose.p[0, :2].cpu().numpy() - xy1)
+        err = np.linalg.norm(object_xy(block) - xy1)
         ok += bool(info["primitive"]["executed"] and err < 0.01)
     figures["pick_place_median_s"] = statistics.median(times)
     figures["pick_place_within_1cm"] = f"{ok}/{n}"
@@ -73,17 +75,27 @@ def bench_primitives(n: int, seed: int) -> dict:
     figures["render_two_views_128px_median_s"] = statistics.median(render_times)
     env.close()
 
-    env = make_primitive_env("panda_stick", [ObjectSpec("small_block", "green")])
-    times = []
+    # Push as the sweep oracle does: the spatula's blade from behind the block to where the
+    # block's centre reaches the target.
+    env = make_primitive_env("panda_spatula", [ObjectSpec("small_block", "green")])
+    half = ALL_SHAPES["small_block"].footprint[0]
+    times, ok = [], 0
     for i in range(n):
         env.reset(seed=seed + i)
         block = env.unwrapped.scene_objects[0]
-        xy0 = block.pose.p[0, :2].cpu().numpy()
-        xy1 = random_target(rng, xy0, margin=0.06)
+        xy0 = object_xy(block)
+        while True:  # the stroke starts behind the block: keep it inside the workspace
+            xy1 = random_target(rng, xy0, margin=0.05)
+            start, end = push_stroke(xy0, xy1, half)
+            if WORKSPACE.contains(start) and WORKSPACE.contains(end):
+                break
         t = time.perf_counter()
-        env.step(action(xy0, 0.0, xy1, 0.0))
+        _, _, _, _, info = env.step(action(start, 0.0, end, 0.0))
         times.append(time.perf_counter() - t)
+        err = np.linalg.norm(object_xy(block) - xy1)
+        ok += bool(info["primitive"]["executed"] and err < 0.02)
     figures["push_median_s"] = statistics.median(times)
+    figures["push_within_2cm"] = f"{ok}/{n}"
     env.close()
     return figures
 
@@ -123,12 +135,11 @@ def main(argv=None):
     args = parser.parse_args(argv)
     if args.what == "primitives":
         figures = bench_primitives(args.n, args.seed)
-        targets = {"pick_place_median_s": 0.7, "push_median_s": None, "render_two_views_128px_median_s": 0.1}
+        targets = {"pick_place_median_s": "<= 0.7 s", "render_two_views_128px_median_s": "<= 0.1 s"}
         print(f"{'measure':36s} {'value':>10s}  target")
         for k, v in figures.items():
-            t = targets.get(k)
             val = f"{v:10.3f}" if isinstance(v, float) else f"{v:>10s}"
-            print(f"{k:36s} {val}  {'<= ' + str(t) + ' s' if t else ''}")
+            print(f"{k:36s} {val}  {targets.get(k, '')}".rstrip())
     else:
         for robot in ("panda", "panda_stick"):
             res = bench_reach(robot, args.grid)

@@ -15,7 +15,8 @@ import imageio.v3 as iio
 import numpy as np
 
 import cotd_maniskill  # noqa: F401
-from cotd_maniskill.primitives import PrimitiveActionWrapper
+from cotd_maniskill.assets.shapes import ALL_SHAPES
+from cotd_maniskill.primitives import PrimitiveActionWrapper, object_xy, primitive_action, push_stroke
 from cotd_maniskill.prompt import MultimodalPrompt, render_object_asset
 from cotd_maniskill.tabletop_env import ObjectSpec
 
@@ -27,10 +28,6 @@ DEMO_OBJECTS = [
 
 def views_strip(views: dict) -> np.ndarray:
     return np.concatenate([views[v]["rgb"] for v in ("front", "top")], axis=1)
-
-
-def object_xy(actor) -> np.ndarray:
-    return actor.pose.p[0, :2].cpu().numpy()
 
 
 def main(argv=None):
@@ -65,12 +62,8 @@ def main(argv=None):
         [views_strip(a.images) for a in prompt.assets.values()], axis=0))
     print(f"prompt: {prompt.text!r} with object assets {list(prompt.assets)}")
 
-    action = {
-        "pose0_position": object_xy(block), "pose0_rotation": np.float32([0.0]),
-        "pose1_position": object_xy(bowl), "pose1_rotation": np.float32([np.pi / 2]),
-    }
     t = time.perf_counter()
-    _, _, _, _, info = env.step(action)
+    _, _, _, _, info = env.step(primitive_action(object_xy(block), 0.0, object_xy(bowl), np.pi / 2))
     p = info["primitive"]
     print(f"pick_place block -> bowl: executed={p['executed']} in {time.perf_counter() - t:.2f} s "
           f"({p['control_steps']} control steps), block now "
@@ -78,24 +71,22 @@ def main(argv=None):
     after = base.render_views()
     env.close()
 
-    stick = PrimitiveActionWrapper(gym.make(
-        "CotdTabletop-v1", robot_uids="panda_stick", objects=[ObjectSpec("small_block", "purple")],
+    spatula = PrimitiveActionWrapper(gym.make(
+        "CotdTabletop-v1", robot_uids="panda_spatula", objects=[ObjectSpec("small_block", "purple")],
         obs_mode="state", control_mode="pd_joint_pos", camera_size=args.camera_size,
     ))
-    stick.reset(seed=args.seed)
-    cube = stick.unwrapped.scene_objects[0]
+    spatula.reset(seed=args.seed)
+    cube = spatula.unwrapped.scene_objects[0]
     start = object_xy(cube)
-    goal = np.clip(start + np.array([0.0, 0.12 if start[1] < 0 else -0.12]), -0.25, 0.25)
+    goal = start + np.array([0.0, 0.12 if start[1] < 0 else -0.12])
     t = time.perf_counter()
-    _, _, _, _, info = stick.step({
-        "pose0_position": start, "pose0_rotation": np.float32([0.0]),
-        "pose1_position": goal, "pose1_rotation": np.float32([0.0]),
-    })
+    stroke = push_stroke(start, goal, block_half_size=ALL_SHAPES["small_block"].footprint[0])
+    _, _, _, _, info = spatula.step(primitive_action(stroke[0], 0.0, stroke[1], 0.0))
     print(f"push small block {np.round(start, 3).tolist()} -> {np.round(goal, 3).tolist()}: "
-          f"executed={info['primitive']['executed']} in {time.perf_counter() - t:.2f} s, moved "
-          f"{np.linalg.norm(object_xy(cube) - start) * 100:.1f} cm")
-    pushed = stick.unwrapped.render_views()
-    stick.close()
+          f"executed={info['primitive']['executed']} in {time.perf_counter() - t:.2f} s, "
+          f"{np.linalg.norm(object_xy(cube) - goal) * 100:.1f} cm from the target")
+    pushed = spatula.unwrapped.render_views()
+    spatula.close()
 
     image = np.concatenate([views_strip(before), views_strip(after), views_strip(pushed)], axis=0)
     iio.imwrite(args.out / "scene.png", image)

@@ -24,6 +24,7 @@ from gymnasium import spaces
 from transforms3d.quaternions import mat2quat
 
 from cotd_maniskill.assets.shapes import ALL_SHAPES
+from cotd_maniskill.spatula import BLADE_SIZE
 from cotd_maniskill.tabletop_env import REST_QPOS
 from cotd_maniskill.workspace import TRANSIT_HEIGHT
 
@@ -511,6 +512,37 @@ def _looks_same_turned_by_pi(base_env, actor) -> bool:
 def _world_aabb(actor) -> tuple[np.ndarray, np.ndarray]:
     mesh = actor.get_first_collision_mesh(to_world_frame=True)
     return mesh.bounds[0], mesh.bounds[1]
+
+
+def primitive_action(xy0, yaw0: float, xy1, yaw1: float) -> dict:
+    """A primitive action in the wrapper's Dict format."""
+    return {
+        "pose0_position": np.asarray(xy0, dtype=np.float32).reshape(-1)[:2],
+        "pose0_rotation": np.array([yaw0], dtype=np.float32),
+        "pose1_position": np.asarray(xy1, dtype=np.float32).reshape(-1)[:2],
+        "pose1_rotation": np.array([yaw1], dtype=np.float32),
+    }
+
+
+def push_stroke(block_xy, target_xy, block_half_size: float, margin: float = 0.01):
+    """The push stroke that brings a block's centre from `block_xy` to `target_xy`: start
+    behind the block (its half size + the blade's half thickness + `margin`) and stop when the
+    block's centre reaches the target, blade in contact."""
+    block_xy, target_xy = np.asarray(block_xy, float), np.asarray(target_xy, float)
+    d = target_xy - block_xy
+    d /= np.linalg.norm(d)
+    contact = block_half_size + BLADE_SIZE[0] / 2
+    return block_xy - (contact + margin) * d, target_xy - contact * d
+
+
+def object_xy(actor) -> np.ndarray:
+    return actor.pose.p[0, :2].cpu().numpy().astype(np.float64)
+
+
+def object_yaw(actor) -> float:
+    """Yaw of an upright object (rotation about z of its x axis)."""
+    rot = actor.pose.to_transformation_matrix()[0, :3, :3].cpu().numpy()
+    return float(np.arctan2(rot[1, 0], rot[0, 0]))
 
 
 def primitive_action_space(workspace) -> spaces.Dict:

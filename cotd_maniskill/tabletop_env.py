@@ -16,6 +16,7 @@ from mani_skill.utils import sapien_utils
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs import Actor, Pose
+from mani_skill.utils.structs.types import SceneConfig, SimConfig
 from transforms3d.euler import euler2quat
 
 from cotd_maniskill.assets.shapes import ALL_SHAPES, build_object, check_shape
@@ -115,6 +116,16 @@ class TabletopEnv(BaseEnv):
         self.object_info: dict[str, ObjectInfo] = {}
         self.segmentation_map: dict[int, ObjectInfo] = {}
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
+
+    @property
+    def _default_sim_config(self):
+        # With ManiSkill's 2 cm contact offset, PhysX reports spurious deep contacts (~5 cm)
+        # between the Panda's box-shaped finger pads and the bowl's thin sloped wall hulls while
+        # they are still ~3 cm apart, which fling the fingers open and drop the object off
+        # target (6 of 20 blocks placed into a bowl). A 5 mm offset avoids that (0 of 20) and
+        # halves the simulation time. (Turning PCM off avoids it too, but then grasped curved
+        # shapes such as the heart turn in the fingers.)
+        return SimConfig(scene_config=SceneConfig(contact_offset=0.005))
 
     # ------------------------------------------------------------------ cameras
     @property

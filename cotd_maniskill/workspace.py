@@ -3,7 +3,7 @@
 The Panda base stands at (-0.615, 0, 0), the table top is z = 0. Every point of the
 workspace is reachable top-down by the planner at every yaw, from the table surface up to
 the transit height: `python -m cotd_maniskill.bench reach` measures this and
-`tests/test_primitives.py` checks the corners.
+`tests/test_env.py` checks the corners.
 """
 
 from __future__ import annotations

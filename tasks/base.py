@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from cotd_maniskill.assets.partitions import LEVELS, Partition, check_level, load_partition
+from cotd_maniskill.primitives import primitive_action  # noqa: F401  (re-exported for the tasks)
 from cotd_maniskill.prompt import MultimodalPrompt, PromptAsset, render_asset
 from cotd_maniskill.tabletop_env import ObjectSpec, TabletopEnv
 
@@ -215,16 +216,6 @@ class LongHorizonTask(TabletopEnv):
 
     def _get_obs_extra(self, info: dict):
         return {}
-
-
-def primitive_action(xy0, yaw0: float, xy1, yaw1: float) -> dict:
-    """A primitive action in the wrapper's Dict format."""
-    return {
-        "pose0_position": np.asarray(xy0, dtype=np.float32)[:2],
-        "pose0_rotation": np.array([yaw0], dtype=np.float32),
-        "pose1_position": np.asarray(xy1, dtype=np.float32)[:2],
-        "pose1_rotation": np.array([yaw1], dtype=np.float32),
-    }
 
 
 def wrap_angle(a: float) -> float:

@@ -1,0 +1,38 @@
+"""Shared fixtures for the tabletop-world tests.
+
+Building an env costs about a second once shaders are compiled (the first render in a process
+costs a few seconds more), so each test module builds the envs it needs once, through
+`make_tabletop`, and closes them when the module is done. Tests reset the envs with their own
+seeds and so do not depend on one another's order.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import pytest
+
+import cotd_maniskill  # noqa: F401  (registers CotdTabletop-v1)
+from cotd_maniskill.primitives import PrimitiveActionWrapper
+
+
+def tabletop(primitives: bool = False, **kwargs):
+    """`CotdTabletop-v1`, state-only, joint-position control, 64 px cameras unless overridden;
+    wrapped in `PrimitiveActionWrapper` if `primitives`."""
+    kwargs = {"obs_mode": "state", "control_mode": "pd_joint_pos", "camera_size": 64, **kwargs}
+    env = gym.make("CotdTabletop-v1", **kwargs)
+    return PrimitiveActionWrapper(env) if primitives else env
+
+
+@pytest.fixture(scope="module")
+def make_tabletop():
+    """A factory of tabletop envs (see `tabletop`), all closed at the end of the module."""
+    envs = []
+
+    def make(**kwargs):
+        env = tabletop(**kwargs)
+        envs.append(env)
+        return env
+
+    yield make
+    for env in envs:
+        env.close()
