@@ -588,6 +588,10 @@ class PrimitiveActionWrapper(gym.Wrapper):
     def step(self, action):
         if self.executor is None:
             raise RuntimeError("call reset() before step()")
+        if not hasattr(action, "keys"):
+            raise ValueError(
+                f"a primitive action is a dict with keys {list(self.action_space.spaces)}, got {type(action).__name__}"
+            )
         missing = [k for k in self.action_space.spaces if k not in action]
         if missing:
             raise ValueError(f"primitive action is missing {missing}; expected keys {list(self.action_space.spaces)}")

@@ -8,17 +8,11 @@ import cotd_maniskill  # noqa: F401  (registers the base world)
 from tasks.base import LongHorizonTask
 
 # One module per task; add a new task's module here and the test sweep picks it up.
-TASK_MODULES = ("rearrange_then_restore", "pick_in_order_then_restore", "sweep_without_exceeding")
+TASK_MODULES = ("rearrange_then_restore", "pick_in_order_then_restore")
 
 TASKS: dict[str, type[LongHorizonTask]] = {}
 for _module in TASK_MODULES:
-    try:
-        _mod = importlib.import_module(f"tasks.{_module}")
-    except ModuleNotFoundError as err:
-        if err.name != f"tasks.{_module}":
-            raise
-        continue
-    for _obj in vars(_mod).values():
+    for _obj in vars(importlib.import_module(f"tasks.{_module}")).values():
         if isinstance(_obj, type) and issubclass(_obj, LongHorizonTask) and _obj.TASK_ID:
             TASKS[_obj.TASK_ID] = _obj
 
