@@ -155,10 +155,14 @@ class MotionPlanner:
         start = self.qpos()
         dt = self.base_env.control_timestep / slowdown
         result = self.planner.plan_screw(pose, start, time_step=dt, wrt_world=True)
-        if result["status"] == "Success":
+        if result["status"] == "Success" and len(result["position"]):
             return self._land(result["position"], pose, start, dt)
         path = self._joint_line(start, pose, min_height) if min_height is not None else self._ik_line(start, pose)
-        return None if path is None else self.planner.TOPP(path, step=dt)[1]
+        if path is None:
+            return None
+        timed = self.planner.TOPP(path, step=dt)[1]
+        # a move to where the TCP already is has an empty time parameterisation: stay put
+        return timed if len(timed) else start[self.arm_idx][None]
 
     def _land(self, path: np.ndarray, pose: np.ndarray, start: np.ndarray, dt: float,
               max_gap: float = 0.3, speed: float = 1.0) -> np.ndarray:
