@@ -8,7 +8,7 @@ import cotd_maniskill  # noqa: F401  (registers the base world)
 from tasks.base import LongHorizonTask
 
 # One module per task; add a new task's module here and the test sweep picks it up.
-TASK_MODULES = ("rearrange_then_restore", "pick_in_order_then_restore")
+TASK_MODULES = ("rearrange_then_restore", "pick_in_order_then_restore", "sweep_without_exceeding")
 
 TASKS: dict[str, type[LongHorizonTask]] = {}
 for _module in TASK_MODULES:

@@ -17,7 +17,7 @@ from mani_skill.utils.registration import register_env
 
 from cotd_maniskill.assets.shapes import ALL_SHAPES, SHAPES
 from cotd_maniskill.tabletop_env import ObjectSpec
-from cotd_maniskill.workspace import WORKSPACE
+from cotd_maniskill.workspace import ROBOT_BASE_XY, WORKSPACE
 from tasks.base import AssetSpec, Episode, LongHorizonTask, as_bool, primitive_action, wrap_angle, yaw_error
 
 # ------------------------------------------------------------------ public constants
@@ -29,10 +29,12 @@ POSITION_TOLERANCE = 0.03
 YAW_TOLERANCE = np.deg2rad(15.0)
 #: "Resting in a container": |z - the object's rest z on the container floor| below this.
 FLOOR_Z_TOLERANCE = 0.01
-#: Container shapes this task uses (the level's base shapes, intersected with this list).
-#: All six library containers work with pick_place's raycast place height: the pallet's slat
-#: gaps (5 mm) are avoided because the oracle's place points are moved onto a slat.
-CONTAINER_SHAPES = ("bowl", "pan", "frame", "container", "pallet", "square")
+#: Container shapes this task uses (the level's base shapes, intersected with this list):
+#: VIMA-Bench's for this task (bowl, frame, square, container, pallet; not the pan, whose low
+#: wall the Panda's open fingers always land on). All work with pick_place's raycast place
+#: height: the pallet's 5 mm slat gaps are avoided by moving the oracle's place points onto a
+#: slat.
+CONTAINER_SHAPES = ("bowl", "frame", "container", "pallet", "square")
 #: The container grid has this many rows (along x, away from the robot), as VIMA-Bench.
 GRID_ROWS = 2
 #: At least this many containers (VIMA: 2 x 3); more when K + 2 exceeds it.
@@ -41,10 +43,11 @@ MIN_CONTAINERS = 6
 CELL_GAP = 0.008
 #: Largest yaw jitter of a container about its grid orientation (shrunk until it fits its cell).
 CONTAINER_YAW_JITTER = np.deg2rad(12.0)
-#: The dragged object starts up to this far (per axis) from where the oracle would place it in
-#: the origin container, and (square-walled containers) within this yaw of a diagonal grasp.
+#: The dragged object starts up to this far (per axis, less where the room to the walls is
+#: tighter) from where the oracle would place it in the origin container, and (square-walled
+#: containers) within this yaw of a diagonal grasp.
 START_JITTER = 0.01
-START_YAW_JITTER = np.deg2rad(8.0)
+START_YAW_JITTER = np.deg2rad(4.0)
 #: L3 demand: candidate angles (degrees, counter-clockwise seen from above); an episode uses
 #: one that is at least 2 x YAW_TOLERANCE away from every symmetry of the object's shape.
 L3_ANGLES_DEG = (30, 45, 60, 90, 120, 135, 150, 180)
@@ -120,22 +123,24 @@ class PickInOrderThenRestoreEnv(LongHorizonTask):
     - K = `size` target containers (default 2, VIMA's); max(6, K + 2) containers in all, on a
       grid of 2 rows x ceil(max(6, K + 2) / 2) columns over the workspace (2 x 3 by default,
       2 x 4 for K = 5, 6; a cell stays empty when the count is odd)
-    - the container shape (one per episode, all containers alike) from the level's base shapes;
-      each container gets a distinct texture from the level's base textures
+    - the container shape (one per episode, all containers alike) from the level's base shapes
+      that VIMA-Bench uses for this task (bowl, frame, square, container box, pallet: not the
+      pan); each container gets a distinct texture from the level's base textures
     - which grid cell holds the origin, each target (in order) and each distractor
     - each container's orientation (among the grid orientations that fit its cell, e.g. the
-      pan's handle along +x or -x), a yaw jitter of up to 12 degrees and an xy jitter, both as
+      pallet's slats along x or y), a yaw jitter of up to 12 degrees and an xy jitter, both as
       large as the cell leaves room for (neighbouring containers stay >= 8 mm apart)
     - the dragged object's shape and texture from the level's dragged shapes / textures (at L3
       only shapes without continuous symmetry), among those the oracle can always pick out of
       the episode's container (not the L-shaped block from a bowl or a frame: its grasps lie
       1.8 cm off its centre, and no spot there leaves room to both its outline and the open
       fingers)
-    - its start: resting on the origin container's floor, up to 1 cm (per axis) from where the
-      oracle would place it (the origin near the centre, the grasp point pulled towards it as
-      far as the outline's room to the walls allows), at a uniformly random yaw -- except in a
-      square-walled container (frame, container box), where the Panda's open fingers fit only
-      across the diagonal: there one of its grasps closes within 8 degrees of the diagonal
+    - its start: resting on the origin container's floor, up to 1 cm (per axis; less where the
+      room to the walls is tight) from where the oracle would place it (the origin near the
+      centre, the grasp point pulled towards it as far as the outline's room to the walls
+      allows), at a uniformly random yaw -- except in a square-walled container (frame,
+      container box), where the Panda's open fingers fit only across the diagonal: there one
+      of its grasps closes within 4 degrees of the diagonal
     - L3: the rotation angle, from {30, 45, 60, 90, 120, 135, 150, 180} degrees, among those at
       least 30 degrees away from every symmetry of the object's shape
     - L2 draws textures from the L2 partition (dragged and base texture sets swapped)
@@ -392,16 +397,21 @@ class PickInOrderThenRestoreEnv(LongHorizonTask):
 
     # ------------------------------------------------------------------ oracle
     def oracle_action(self) -> dict | None:
-        """The next primitive: pick the object with one of its shape's grasps and put it into
-        the next target, or finally back into the origin container (turned by the L3 angle).
+        """The next primitive: pick the object and put it into the next target, or finally back
+        into the origin container (turned by the L3 angle).
 
-        Closed-loop (recomputed from the current state; a primitive that did not get the object
-        there is retried with the next grasp). Inside a walled container the open fingers need
-        room: the grasps are ranked by the room their open fingers leave to the walls, and a
-        placement into a target sets up the next pick -- in a square-walled container (frame,
-        container box) the object is turned (by at most 45 degrees) so that a grasp closes along
-        the container's diagonal, and its grasp point is brought as near the centre as the
-        object's outline allows. The last placement puts the object's origin at the centre."""
+        Closed-loop: recomputed from the current state; a primitive that did not get the object
+        there is retried with another grasp. The grasps are the shape's, with their copies
+        under its rotational symmetry (`object_grasps`). A pick uses the grasp whose open fingers
+        have room to the walls of the container the object lies in (`FINGER_ROOM_MIN`) and,
+        among those, closes nearest the arm's natural top-down wrist line there (across the
+        line from the robot base: the wrist then stays near its rest angle, and the arm does not
+        drift into contorted configurations over many primitives). A placement into a target
+        sets up the next pick: the object is turned (by at most 90 degrees, usually far less)
+        so that a grasp closes along that natural line -- in a square-walled container along
+        the diagonal nearest it, the only way the open fingers fit -- and that grasp's point is
+        brought as near the centre as the outline's room to the walls allows. The last placement
+        puts the object's origin at the centre of the origin container."""
         info = self._evaluate()
         if bool(info["success"][0]) or bool(info["fail"][0]):
             return None
@@ -417,7 +427,7 @@ class PickInOrderThenRestoreEnv(LongHorizonTask):
         mem = self._oracle_memory
         if mem.get("steps") == steps and mem.get("phase") == nxt:
             return mem["action"]
-        tries = mem["tries"] + 1 if mem.get("phase") == nxt else 0
+        failed = mem.get("failed", []) + [mem["grasp"]] if mem.get("phase") == nxt else []
 
         name = self.dragged_name
         oshape = self.object_info[name].shape
@@ -425,22 +435,23 @@ class PickInOrderThenRestoreEnv(LongHorizonTask):
         cshape = ex["container_shape"]
         oxy, oyaw = self.xy(name), self.yaw(name)
         cc = self._containers()
-        grasps = spec.world_grasps(oxy[0], oxy[1], oyaw)
+        grasps = world_grasps(oshape, oxy, oyaw)
 
-        # pick: the grasp whose open fingers keep most room to the walls of where it lies
+        # pick: enough room for the open fingers where it lies, then the most natural line;
+        # a retry avoids the lines that failed (at about the same spot)
         src = self._container_under(oxy)
-        if src is not None and cshape in WALLS:
-            room = [finger_clearance(cshape, cc["xy"][src], cc["yaw"][src], g[:2], g[2]) for g in grasps]
-        else:
-            room = [0.0] * len(grasps)
-        order = sorted(range(len(grasps)), key=lambda i: (-round(room[i], 4), i))
-        # mplib's screw planner returns an empty path (and the executor raises) for a move to
-        # where the TCP already is: do not start where the last primitive left the gripper
-        # (a grasp right where the object was just set down; every shape has a second grasp
-        # at another point or closing angle)
-        order = [i for i in order if not self._tcp_is_over(grasps[i])] + \
-                [i for i in order if self._tcp_is_over(grasps[i])]
-        pick = order[tries % len(order)]
+        enough = FINGER_ROOM_MIN.get(cshape, 0.0) + ROOM_TO_SPARE
+
+        def key(i):
+            gx, gy, ga = grasps[i]
+            room = np.inf
+            if src is not None and cshape in WALLS:
+                room = finger_clearance(cshape, cc["xy"][src], cc["yaw"][src], (gx, gy), ga)
+            tried = any(np.hypot(gx - fx, gy - fy) < 0.01 and _line_dist(ga, fa) < RETRY_LINE_SEPARATION
+                        for fx, fy, fa in failed)
+            return (tried, -round(min(room, enough), 4), round(_line_dist(ga, natural_line((gx, gy))), 3), i)
+
+        pick = min(range(len(grasps)), key=key)
 
         gi = cc["names"].index(goal)
         gxy, gyaw = cc["xy"][gi], float(cc["yaw"][gi])
@@ -450,33 +461,48 @@ class PickInOrderThenRestoreEnv(LongHorizonTask):
         elif final:
             turn, ref = 0.0, None
         else:
-            turn, ref = _setup_next_pick(oshape, cshape, oyaw, gyaw, avoid=pick)
+            turn, ref = _setup_next_pick(oshape, cshape, oyaw, gxy, gyaw)
         yaw_f = oyaw + turn
         origin_at = gxy if ref is None else _place_origin(oshape, cshape, gxy, gyaw, yaw_f, ref)
 
-        g_obj = np.asarray(spec.grasps[pick][:2])
-        place = origin_at + _rot(yaw_f) @ g_obj
         gx, gy, ga = grasps[pick]
-        if np.linalg.norm(place - (gx, gy)) < DEGENERATE_MOVE and abs(turn) < DEGENERATE_TURN:
+        pick_xy = np.array([gx, gy])
+        # mplib's screw planner returns an empty path (and the executor raises) for a move to
+        # where the TCP already is -- as when the object is picked right where the last
+        # primitive set it down with that grasp: then grasp 3 mm to the side, across the line
+        tcp_xy = self._tcp_over(grasps[pick])
+        if tcp_xy is not None:
+            side = np.array([-math.sin(ga), math.cos(ga)])  # across the closing line
+            off = float(side @ (pick_xy - tcp_xy))
+            if abs(off) > 5e-4:
+                side = side * np.sign(off)  # away from the TCP
+            elif src is not None and side @ (cc["xy"][src] - pick_xy) < 0:
+                side = -side  # else towards the centre
+            pick_xy = pick_xy + DEGENERATE_SHIFT * side
+        g_obj = _rot(oyaw).T @ (pick_xy - oxy)  # the grasped point, object frame
+        place = origin_at + _rot(yaw_f) @ g_obj
+        if np.linalg.norm(place - pick_xy) < DEGENERATE_MOVE and abs(turn) < DEGENERATE_TURN:
             # set down where it is picked (it lies in the goal, but does not count): the carry
-            # would be a move to where the TCP is; shift the place point towards the centre
-            # (or along the container's x axis when it is there)
-            d = gxy - place
-            d = d / np.linalg.norm(d) if np.linalg.norm(d) > 1e-3 else _rot(gyaw)[:, 0]
-            place = place + 1.5 * DEGENERATE_MOVE * d
+            # would be a move to where the TCP is; set it down a little further on (towards
+            # the centre, or along the container's x axis when it is there)
+            d = place - pick_xy if np.linalg.norm(place - pick_xy) > 5e-4 else gxy - pick_xy
+            d = d / np.linalg.norm(d) if np.linalg.norm(d) > 5e-4 else _rot(gyaw)[:, 0]
+            place = pick_xy + DEGENERATE_SHIFT * d
         if cshape == "pallet":
             place = _onto_slat(gxy, gyaw, place)
-        action = primitive_action((gx, gy), ga, place, wrap_angle(ga + turn))
-        self._oracle_memory = {"steps": steps, "phase": nxt, "tries": tries, "action": action}
+        action = primitive_action(pick_xy, ga, place, wrap_angle(ga + turn))
+        self._oracle_memory = {"steps": steps, "phase": nxt, "action": action, "failed": failed,
+                               "grasp": (float(pick_xy[0]), float(pick_xy[1]), float(ga))}
         return action
 
-    def _tcp_is_over(self, grasp) -> bool:
-        """Whether the TCP is (about) at the transit pose above a grasp (x, y, closing yaw)."""
+    def _tcp_over(self, grasp) -> np.ndarray | None:
+        """The TCP's xy if it is (about) at the transit pose above a grasp (x, y, closing yaw)."""
         m = self.agent.tcp.pose.to_transformation_matrix()[0].cpu().numpy()
         closing = math.atan2(m[1, 1], m[0, 1])  # the TCP's y axis (see primitives.top_down_pose)
         line = abs((grasp[2] - closing + np.pi / 2) % np.pi - np.pi / 2)  # closing lines: mod pi
-        return bool(m[2, 3] > 0.08 and np.linalg.norm(m[:2, 3] - np.asarray(grasp[:2])) < DEGENERATE_MOVE
-                    and line < DEGENERATE_TURN)
+        xy = m[:2, 3].astype(np.float64)
+        near = np.linalg.norm(xy - np.asarray(grasp[:2])) < DEGENERATE_MOVE
+        return xy if m[2, 3] > 0.08 and near and line < DEGENERATE_TURN else None
 
     def _container_under(self, xy) -> int | None:
         """Index of the container whose outline's inner region holds xy (any height)."""
@@ -491,9 +517,16 @@ class PickInOrderThenRestoreEnv(LongHorizonTask):
 
 
 # ------------------------------------------------------------------ oracle geometry
-#: Moves shorter than this (and turns smaller than that) count as "to where the TCP already is".
-DEGENERATE_MOVE = 0.006
-DEGENERATE_TURN = np.deg2rad(5.0)
+#: Moves shorter than this (and turns smaller than that) count as "to where the TCP already
+#: is" (mplib's screw planner can return an empty path for them: the executor then raises);
+#: the oracle makes them this long instead.
+DEGENERATE_MOVE = 0.005
+DEGENERATE_TURN = np.deg2rad(2.0)
+DEGENERATE_SHIFT = 0.003
+#: A pick prefers grasps with this much room beyond FINGER_ROOM_MIN, then the natural line.
+ROOM_TO_SPARE = 0.003
+#: A retry does not use a closing line within this angle of one that failed at that spot.
+RETRY_LINE_SEPARATION = np.deg2rad(20.0)
 #: Inner walls of the walled containers, from `cotd_maniskill.assets.shapes`: "square" walls at
 #: this half width, or "round" walls of this radius (the bowl's sloped wall at its floor).
 WALLS = {"frame": ("square", 0.053), "container": ("square", 0.057),
@@ -503,12 +536,14 @@ WALLS = {"frame": ("square", 0.053), "container": ("square", 0.057),
 FINGER_REACH = 0.0555
 FINGER_PAD_HALF_WIDTH = 0.009
 #: Least room (in the model of `finger_clearance`) the open fingers need to the walls for a
-#: firm grasp, from grasps measured on the Panda: a frame's 2 cm rim held them up (a grasp
-#: 17 mm too high) at -1.4 mm and not at +7.4 mm; a container box's walls never did from
-#: +1.5 mm on; in a bowl they ride up its sloped wall (a grasp ~2.5 cm too high) from about
-#: -15 mm on (a grasp point 6-8 mm off-centre); in a pan they always rest on its low wall (a
-#: grasp ~14 mm too high, which still holds) from -6 mm down to -18 mm at least.
-FINGER_ROOM_MIN = {"frame": 0.003, "container": 0.0, "bowl": -0.014, "pan": -0.018}
+#: firm grasp, from grasps measured on the Panda (the model is good to ~3 mm): a frame's 2 cm
+#: rim held them up (a grasp 17 mm too high) at -1.4 mm, not at +7.4 mm; a container box's
+#: 3 cm walls at +1.3 mm (a heart a cm off-centre: 24 mm too high, missed), not at +1.5 mm
+#: with a centred grasp nor from +5 mm on; in a bowl they ride up its sloped wall (a grasp
+#: ~2.5 cm too high) from about -15 mm on (a grasp point 6-8 mm off-centre); in a pan they
+#: always rest on its low wall (a grasp ~14 mm too high, which still holds) from -6 mm down to
+#: -18 mm at least.
+FINGER_ROOM_MIN = {"frame": 0.005, "container": 0.005, "bowl": -0.012, "pan": -0.018}
 #: Room the oracle keeps between the object's outline and a container's walls (covers the
 #: ~5 mm placement error of pick_place: an object set down on a wall rests tilted, not in).
 OUTLINE_MARGIN = 0.006
@@ -558,26 +593,72 @@ def outline_clearance(container: str, cxy, cyaw: float, shape: str, oxy, oyaw: f
     return _wall_room(container, (world - np.asarray(cxy)) @ _rot(cyaw))
 
 
-def _setup_next_pick(shape: str, container: str, yaw: float, cyaw: float,
-                     avoid: int | None = None) -> tuple[float, int]:
-    """The turn to give the object as it goes into `container`, and the grasp (index) the
-    next pick should use: in a square-walled container the grasp whose closing line is turned
-    onto the container's diagonal with the least turn (its open fingers then fit), else no turn
-    and the grasp nearest the object's centre. Not grasp `avoid` (the one carrying the object
-    there: the gripper leaves right above it, and a pick from where the TCP already is cannot
-    be planned)."""
+def natural_line(xy) -> float:
+    """The closing line (yaw, mod pi) of the Panda's fingers reaching top-down to xy with the
+    wrist at its rest angle: across the line from the robot base."""
+    return float(np.pi / 2 + math.atan2(xy[1] - ROBOT_BASE_XY[1], xy[0] - ROBOT_BASE_XY[0]))
+
+
+def _line_dist(a: float, b: float) -> float:
+    """Angle between two closing lines (yaws mod pi)."""
+    return abs((a - b + np.pi / 2) % np.pi - np.pi / 2)
+
+
+def _line_turn(target: float, line: float) -> float:
+    """The turn in (-pi/2, pi/2] that brings closing line `line` onto line `target`."""
+    return float(-((line - target + np.pi / 2) % np.pi - np.pi / 2))
+
+
+@functools.lru_cache(maxsize=None)
+def object_grasps(shape: str) -> tuple[tuple[float, float, float], ...]:
+    """The shape's grasps (object frame: x, y, closing angle), plus the copies of those at its
+    centre turned by its rotational symmetry (every 30 deg for a triangle or hexagon, 18 deg
+    for a pentagon, star or flower, 15 deg for a ring or disk); one per closing line."""
     spec = ALL_SHAPES[shape]
-    near = [float(np.hypot(gx, gy)) for gx, gy, _ in spec.grasps]
-    allowed = [i for i in range(len(spec.grasps)) if i != avoid] or [avoid]
-    if WALLS.get(container, ("",))[0] != "square":
-        return 0.0, min(allowed, key=lambda i: (near[i], i))
+    centre = _outline(shape).mean(axis=0)
+    sym = spec.yaw_symmetry
+    steps = [2 * np.pi * k / sym for k in range(1, sym)] if sym >= 2 else \
+        ([np.pi * k / 12 for k in range(1, 12)] if sym == 0 else [])
+    out: list[tuple[float, float, float]] = []
+
+    def add(g):
+        if not any(np.hypot(g[0] - h[0], g[1] - h[1]) < 1e-4 and _line_dist(g[2], h[2]) < 1e-3 for h in out):
+            out.append((float(g[0]), float(g[1]), float(wrap_angle(g[2]))))
+
+    for gx, gy, ga in spec.grasps:
+        add((gx, gy, ga))
+    for gx, gy, ga in spec.grasps:
+        if np.hypot(gx - centre[0], gy - centre[1]) < 1e-3:
+            for step in steps:
+                add((gx, gy, ga + step))
+    return tuple(out)
+
+
+def world_grasps(shape: str, oxy, oyaw: float) -> list[tuple[float, float, float]]:
+    """`object_grasps` for an object at (oxy, oyaw): world (x, y, closing yaw)."""
+    r = _rot(oyaw)
+    return [(*(np.asarray(oxy, dtype=float) + r @ (gx, gy)), float(wrap_angle(ga + oyaw)))
+            for gx, gy, ga in object_grasps(shape)]
+
+
+def _setup_next_pick(shape: str, container: str, yaw: float, cxy, cyaw: float) -> tuple[float, int]:
+    """The turn to give the object (at `yaw`) as it goes into a container at (cxy, cyaw), and
+    the grasp (index into `object_grasps`) the next pick is to use: one the oracle can set up
+    there (`_feasible_refs`), turned so that it closes along the natural line at the container
+    (in a square-walled one: along the diagonal nearest that line); nearest the centre first
+    in a round-walled container, else the least turn first."""
+    grasps = object_grasps(shape)
+    kind = WALLS.get(container, ("",))[0]
+    target = natural_line(cxy)
+    if kind == "square":
+        diagonals = (cyaw + np.pi / 4, cyaw + 3 * np.pi / 4)
+        target = min(diagonals, key=lambda d: _line_dist(d, target))
     best = None
-    for i in allowed:
-        ga = spec.grasps[i][2]
-        closing = yaw + ga
-        # closing lines repeat every pi, the container's diagonals every pi / 2
-        turn = float((cyaw + np.pi / 4 - closing + np.pi / 4) % (np.pi / 2) - np.pi / 4)
-        key = (round(abs(turn), 6), near[i], i)
+    for i in _feasible_refs(shape, container) or range(len(grasps)):
+        gx, gy, ga = grasps[i]
+        turn = _line_turn(target, yaw + ga)
+        near = round(float(np.hypot(gx, gy)), 3)
+        key = (near, round(abs(turn), 4), i) if kind == "round" else (round(abs(turn), 4), near, i)
         if best is None or key < best[0]:
             best = (key, turn, i)
     return best[1], best[2]
@@ -596,9 +677,9 @@ def _best_origin(shape: str, container: str, cxy, cyaw: float, yaw: float, ref: 
     cxy = np.asarray(cxy, dtype=float)
     if container not in WALLS:
         return np.inf, cxy
-    spec = ALL_SHAPES[shape]
-    g = _rot(yaw) @ np.asarray(spec.grasps[ref][:2])
-    closing = yaw + spec.grasps[ref][2]
+    gx, gy, ga = object_grasps(shape)[ref]
+    g = _rot(yaw) @ np.array([gx, gy])
+    closing = yaw + ga
     cap = min(POSITION_TOLERANCE, *ALL_SHAPES[container].inner_half_extents) - 0.004
     best = None
     for lam in np.linspace(1.0, 0.0, 21):
@@ -614,21 +695,24 @@ def _best_origin(shape: str, container: str, cxy, cyaw: float, yaw: float, ref: 
 
 
 @functools.lru_cache(maxsize=None)
-def pair_feasible(shape: str, container: str) -> bool:
-    """Whether the oracle can always set `shape` down in `container` where the next pick finds
-    room (`_place_origin` meets both margins at every yaw). Not so for the L-shaped block in a
-    bowl or a frame: its grasps lie 1.8 cm off its centre."""
+def _feasible_refs(shape: str, container: str) -> tuple[int, ...]:
+    """The grasps (indices into `object_grasps`) the oracle can set up in a container: some
+    spot meets both OUTLINE_MARGIN and FINGER_ROOM_MIN (`_place_origin`) with the grasp closing
+    along a diagonal of a square-walled container, at any yaw in a round-walled one (by their
+    symmetry one case each). All of them in a container without walls."""
+    grasps = object_grasps(shape)
     if container not in WALLS:
-        return True
-    # round walls: the yaw does not matter; square walls: the object is turned onto a diagonal
-    # (a few distinct cases), or starts within START_YAW_JITTER of one
-    yaws = [0.0] if WALLS[container][0] == "round" else np.linspace(-np.pi, np.pi, 16, endpoint=False)
-    for avoid in [None, *range(len(ALL_SHAPES[shape].grasps))]:
-        for yaw in yaws:
-            turn, ref = _setup_next_pick(shape, container, float(yaw), 0.0, avoid)
-            if _best_origin(shape, container, (0.0, 0.0), 0.0, float(yaw) + turn, ref)[0] < 0:
-                return False
-    return True
+        return tuple(range(len(grasps)))
+    line = np.pi / 4 if WALLS[container][0] == "square" else 0.0
+    return tuple(i for i, (_, _, ga) in enumerate(grasps)
+                 if _best_origin(shape, container, (0.0, 0.0), 0.0, line - ga, i)[0] >= 0)
+
+
+def pair_feasible(shape: str, container: str) -> bool:
+    """Whether the oracle can set `shape` down in `container` where the next pick finds room
+    (`_feasible_refs`). Not so for the L-shaped block in a bowl or a frame: its grasps lie
+    1.8 cm off its centre."""
+    return bool(_feasible_refs(shape, container))
 
 
 def _onto_slat(cxy, cyaw: float, xy: np.ndarray) -> np.ndarray:
@@ -658,23 +742,23 @@ def _sample_start(rng, shape: str, container: str, cpose) -> tuple[float, float,
     container, the open fingers of a grasp have room (along the sides of a frame or box they
     do not fit)."""
     cx, cy, cyaw = cpose
-    spec = ALL_SHAPES[shape]
     square = WALLS.get(container, ("",))[0] == "square"
     centre = np.array([cx, cy])
     for _ in range(1000):
         yaw = float(rng.uniform(-np.pi, np.pi))
-        turn, ref = _setup_next_pick(shape, container, yaw, cyaw)
+        turn, ref = _setup_next_pick(shape, container, yaw, centre, cyaw)
         if square:
             yaw = yaw + turn + float(rng.uniform(-START_YAW_JITTER, START_YAW_JITTER))
         yaw = wrap_angle(yaw)
-        off = _rot(cyaw) @ rng.uniform(-START_JITTER, START_JITTER, size=2)
-        x, y = _place_origin(shape, container, centre, cyaw, yaw, ref) + off
+        slack, ideal = _best_origin(shape, container, centre, cyaw, yaw, ref)
+        jitter = min(START_JITTER, max(slack, 0.0) / 1.5)  # as far as the margins allow
+        x, y = ideal + _rot(cyaw) @ rng.uniform(-jitter, jitter, size=2)
         if np.abs(_rot(cyaw).T @ (np.array([x, y]) - centre)).max() > POSITION_TOLERANCE:
             continue
         if outline_clearance(container, centre, cyaw, shape, (x, y), yaw) < OUTLINE_MARGIN:
             continue
         if container in WALLS and max(finger_clearance(container, centre, cyaw, g[:2], g[2])
-                                      for g in spec.world_grasps(x, y, yaw)) < FINGER_ROOM_MIN[container]:
+                                      for g in world_grasps(shape, (x, y), yaw)) < FINGER_ROOM_MIN[container]:
             continue
         return float(x), float(y), yaw
     raise RuntimeError(f"no start pose of a {shape} in a {container} leaves room to pick it")

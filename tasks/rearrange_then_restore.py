@@ -209,8 +209,8 @@ def rotate_angles(symmetry: int) -> list[int]:
 # ---------------------------------------------------------------------------------- grasps
 #: half width of a Panda finger pad across the closing axis (the strip the fingers squeeze).
 PAD_HALF_WIDTH = 0.009
-#: contacts must lie within this of the pads' middle line (not at their edges).
-PAD_INNER_HALF_WIDTH = 0.005
+#: the pads' middle line, as a strip this wide; and their inner part.
+PAD_LINE_HALF_WIDTH, PAD_INNER_HALF_WIDTH = 0.0005, 0.005
 _GRASP_ANGLES = np.deg2rad(np.arange(0.0, 180.0, 5.0))
 _GRASP_LATERALS = np.arange(-0.012, 0.0121, 0.003)
 _ROT_PERTURB = np.deg2rad([-8.0, -4.0, 4.0, 8.0])
@@ -228,9 +228,12 @@ def stable_grasps(shape: str) -> tuple[tuple[float, float, float], ...]:
     (angle, lateral offset of the line from the origin) whose squeezed width -- the extent along
     the closing axis of the material inside the pads' strip -- does not shrink when the object
     turns by a few degrees or slides a few mm across the line: the squeeze has nothing to turn or
-    push it towards; and (where the shape has such lines at all: not the star) the extreme points
-    it squeezes lie within 5 mm of the pads' middle line. The grasp point is the middle of that
-    material. Ranked by its distance from the origin (the object turns about the grasp point)."""
+    push it towards; and the open fingers come down clear of it. The grasp point is the middle
+    of that material. Only grasps of the best contact quality the shape has are kept: 0 = both
+    extreme points it squeezes lie on the pads' middle line (most shapes), 1 = within 5 mm of it
+    (the V), 2 = anywhere (the star: its tips are narrower than a pad). Ranked by the grasp
+    point's distance from the origin (the object turns about the grasp point). Returns
+    (x, y, closing angle, quality)."""
     from shapely import affinity
     from shapely.geometry import Polygon, box
     from shapely.ops import unary_union
@@ -239,14 +242,19 @@ def stable_grasps(shape: str) -> tuple[tuple[float, float, float], ...]:
     body = unary_union([Polygon(np.asarray(p)[:, :2]).convex_hull for p in spec.parts]).buffer(0)
     big = 0.2
 
-    def width(geom, angle, lateral, half=PAD_HALF_WIDTH):
-        # material of `geom` in the strip |v . x - lateral| <= half, v across the closing axis
+    def extent(geom, angle, lateral, half=PAD_HALF_WIDTH):
+        # material of `geom` in the strip |v . x - lateral| <= half (v across the closing axis):
+        # its extent (lo, hi) along the closing axis
         g = affinity.rotate(geom, -angle, origin=(0, 0), use_radians=True)  # closing axis -> +x
         m = g.intersection(box(-big, lateral - half, big, lateral + half))
-        if m.is_empty or m.area < 1e-7:
+        if m.is_empty or m.area < 1e-9:
             return None
         x0, _, x1, _ = m.bounds
-        return x1 - x0, (x0 + x1) / 2
+        return x0, x1
+
+    def width(geom, angle, lateral, half=PAD_HALF_WIDTH):
+        e = extent(geom, angle, lateral, half)
+        return None if e is None else (e[1] - e[0], (e[0] + e[1]) / 2)
 
     # closing across the hull's edges exactly (flat pads on flat sides), and every 5 degrees
     hull = np.asarray(body.convex_hull.exterior.coords)
@@ -263,8 +271,19 @@ def stable_grasps(shape: str) -> tuple[tuple[float, float, float], ...]:
             if w is None:
                 continue
             w0, mid = w
+            # the open fingers (inner faces 4 cm from the grasp point) come down clear of it
+            g = affinity.rotate(body, -a, origin=(0, 0), use_radians=True)
+            fingers = (box(mid + 0.04, lat - 0.011, mid + 0.066, lat + 0.011),
+                       box(mid - 0.066, lat - 0.011, mid - 0.04, lat + 0.011))
+            if any(g.intersection(f).area > 1e-8 for f in fingers):
+                continue
+            # contact quality: 0 = both contacts on the pads' middle line; 1 = within 5 mm of it;
+            # 2 = at a pad's edge only (where a turn of the object lets a finger slip past it,
+            # e.g. into the slot of a U, and the object hangs on the finger)
+            strip, line = extent(body, a, lat), extent(body, a, lat, PAD_LINE_HALF_WIDTH)
             inner = width(body, a, lat, PAD_INNER_HALF_WIDTH)
-            edge_only = inner is None or inner[0] < w0 - 2e-4  # the pads would touch it at their edges
+            quality = (0 if line is not None and abs(line[0] - strip[0]) < 1e-3 and abs(line[1] - strip[1]) < 1e-3
+                       else 1 if inner is not None and inner[0] >= w0 - 2e-4 else 2)
             u, v = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
             centre = mid * u + lat * v  # the grasp point
             ok = True
@@ -279,20 +298,19 @@ def stable_grasps(shape: str) -> tuple[tuple[float, float, float], ...]:
                     ok = False
                     break
             if ok and w0 < GRIPPER_MAX_OPENING - 0.01:
-                out.append((edge_only, float(np.hypot(*centre)), float(centre[0]), float(centre[1]), float(a)))
+                out.append((quality, float(np.hypot(*centre)), float(centre[0]), float(centre[1]), float(a)))
     out.sort()
-    if any(not e for e, *_ in out):  # the star has none: its tips are all narrower than a pad
-        out = [c for c in out if not c[0]]
-    return tuple((x, y, a) for _, _, x, y, a in out)
+    best = out[0][0] if out else 0
+    return tuple((x, y, a, q) for q, _, x, y, a in out if q == best)  # only the best contacts
 
 
-def world_grasps(shape: str, xy, yaw: float) -> list[tuple[float, float, float]]:
-    """`stable_grasps` (else the shape's own grasps) for an object at (xy, yaw): world
-    (x, y, closing yaw)."""
-    local = stable_grasps(shape) or SHAPES[shape].grasps
+def world_grasps(shape: str, xy, yaw: float) -> list[tuple[float, float, float, int]]:
+    """`stable_grasps` (else the shape's own grasps, quality 3) for an object at (xy, yaw):
+    world (x, y, closing yaw, contact quality)."""
+    local = stable_grasps(shape) or tuple((*g, 3) for g in SHAPES[shape].grasps)
     c, s = np.cos(yaw), np.sin(yaw)
-    return [(float(xy[0] + c * gx - s * gy), float(xy[1] + s * gx + c * gy), wrap_angle(ga + yaw))
-            for gx, gy, ga in local]
+    return [(float(xy[0] + c * gx - s * gy), float(xy[1] + s * gx + c * gy), wrap_angle(ga + yaw), q)
+            for gx, gy, ga, q in local]
 
 
 def _rot(a: float) -> np.ndarray:
@@ -769,15 +787,15 @@ class RearrangeThenRestoreEnv(LongHorizonTask):
         offsets = RETRY_YAW_OFFSETS if yaw_free and sym != 0 else (0.0,)
         stable = world_grasps(shape, cur, cur_yaw)
         centre = stable[0][:2] if stable else (float(cur[0]), float(cur[1]))
-        fallback = spec.world_grasps(cur[0], cur[1], cur_yaw)
-        fallback += [(*centre, wrap_angle(cur_yaw + k * np.pi / 6)) for k in range(6)]
+        fallback = [(*g, 3) for g in spec.world_grasps(cur[0], cur[1], cur_yaw)]
+        fallback += [(*centre, wrap_angle(cur_yaw + k * np.pi / 6), 3) for k in range(6)]
         names = [n for n in self._actors if n != name]
         others = [(self._p(n)[:2], self._radius[n]) for n in names]
         place_obstacles = [o for o, n in zip(others, names) if n != support]
         ws = self.workspace
         cands = []
         for tier, grasps in enumerate((stable, fallback)):
-            for gi, (gx, gy, ga) in enumerate(grasps):
+            for gi, (gx, gy, ga, quality) in enumerate(grasps):
                 g = np.array([gx, gy])
                 for oi, off in enumerate(offsets if tier == 0 else (0.0,)):
                     for di, delta in enumerate(deltas):
@@ -787,9 +805,13 @@ class RearrangeThenRestoreEnv(LongHorizonTask):
                             continue
                         clear = min(self._finger_clearance(g, ga, others),
                                     self._finger_clearance(land, ga + delta, place_obstacles))
-                        cands.append(((tier, oi, -min(clear, CLEARANCE_CAP), di, gi), g, ga, land, delta))
+                        # rank: stable before fallback grasps, the exact yaw before offsets, fingers
+                        # clear of other objects, better contacts, more clearance (up to a cap),
+                        # smaller turns, grasps nearer the origin
+                        rank = (tier, oi, clear < 0, quality, -min(clear, CLEARANCE_CAP), di, gi)
+                        cands.append((rank, g, ga, land, delta))
         if not cands:  # nothing inside the workspace: aim at the first grasp anyway
-            gx, gy, ga = (stable or fallback)[0]
+            gx, gy, ga, _ = (stable or fallback)[0]
             g = np.array([gx, gy])
             cands = [((0,), g, ga, dest_xy + _rot(deltas[0]) @ (g - cur), deltas[0])]
         cands.sort(key=lambda c: c[0])

@@ -244,7 +244,11 @@ def test_state_dict_round_trip_mid_episode(env):
     # the next pick does not start where the gripper was left (mplib cannot plan a null move)
     a = base.oracle_action()
     assert base.oracle_action() is a  # asking again without acting gives the same action
-    assert not base._tcp_is_over((*a["pose0_position"], float(a["pose0_rotation"][0])))
+    m = base.agent.tcp.pose.to_transformation_matrix()[0].numpy()
+    yaw0 = float(a["pose0_rotation"][0])
+    across = np.array([-np.sin(yaw0), np.cos(yaw0)]) @ (a["pose0_position"] - m[:2, 3])
+    line = abs((yaw0 - np.arctan2(m[1, 1], m[0, 1]) + np.pi / 2) % np.pi - np.pi / 2)
+    assert abs(across) >= 0.0025 or line >= np.deg2rad(2)
     state = base.get_state_dict()
     poses = _poses(base)
     env.step(base.oracle_action())

@@ -158,12 +158,18 @@ def test_stable_grasps_close_across_flat_sides():
         assert R.stable_grasps(shape), shape
     # the hexagon (vertices on +-x) and the diamond are squeezed across parallel edges, never
     # across two vertices, which would turn them in the fingers
-    for x, y, a in R.stable_grasps("hexagon")[:3]:
+    for x, y, a, _ in R.stable_grasps("hexagon")[:3]:
         assert abs(np.rad2deg(a) % 60 - 30) < 1e-3
     edge_normal = np.rad2deg(np.arctan2(0.018, 0.025))
-    for x, y, a in R.stable_grasps("diamond")[:2]:
+    for x, y, a, _ in R.stable_grasps("diamond")[:2]:
         assert min(abs(np.rad2deg(a) - edge_normal), abs(np.rad2deg(a) - (180 - edge_normal))) < 1e-3
-    assert all(abs(np.rad2deg(a) - 90) < 1e-3 for _, _, a in R.stable_grasps("pill"))  # across, never along
+    assert all(abs(np.rad2deg(a) - 90) < 1e-3 for _, _, a, _ in R.stable_grasps("pill"))  # across, never along
+    # the U is squeezed on solid material under the pads' middle, never by the end of one arm
+    # next to its slot (a finger then slips into the slot and the U hangs on it)
+    assert all(q == 0 for *_, q in R.stable_grasps("letter_U")[:8])
+    assert all(not (q == 0 and 1e-6 < abs(x) < 0.01 and abs(np.rad2deg(a) - 90) < 1)
+               for x, y, a, q in R.stable_grasps("letter_U"))
+    assert all(y > -0.015 for x, y, a, q in R.stable_grasps("letter_U"))  # no finger in the slot
 
 
 # --------------------------------------------------------------------------------------------- #

@@ -16,7 +16,7 @@ TASK_IDS = sorted(TASKS)
 
 
 def test_every_task_module_registers_a_task():
-    assert len(TASKS) == len(TASK_MODULES) >= 2
+    assert len(TASKS) == len(TASK_MODULES) >= 3
 
 
 def test_unknown_task_lists_valid_ones():
@@ -79,8 +79,10 @@ def test_same_seed_same_episode(task_env):
 
 def test_state_round_trip_after_one_primitive(task_env):
     task_id, env = task_env
-    env.reset(seed=7)
     base = env.unwrapped
+    # an episode that needs at least two primitives (some have horizon 1)
+    seed = next(s for s in range(7, 40) if env.reset(seed=s) and base.horizon >= 2)
+    env.reset(seed=seed)
     env.step(base.oracle_action())
     saved = base.get_state_dict()
     snapshot = base.get_state()

@@ -1,0 +1,439 @@
+"""SweepWithoutExceeding-v1: success rules on hand-made scenes, the oracle, determinism, state
+round trips, the prompt, levels and bad input.
+
+Two envs are built for the module (train and L3, default size) plus one at a larger size for a
+single oracle rollout; each is reused across seeds with `reset(seed=...)`. Hand-made scenes set
+block poses directly and call `evaluate()`. Sampling-only checks (levels, prompts over many seeds)
+call `_sample_episode` on an env-less instance: it is pure numpy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import tasks
+from cotd_maniskill.assets.partitions import load_partition
+from tasks.oracle import make_task_env, run_oracle
+from tasks.sweep_without_exceeding import (
+    BLOCK_HALF,
+    LINE_UP_TOLERANCE,
+    PROMPT_TEMPLATE,
+    PROMPT_TEMPLATE_L3,
+    QUANTIFIERS,
+    X_OPEN,
+    Y_INNER,
+    SweepWithoutExceeding,
+)
+
+TASK = SweepWithoutExceeding.TASK_ID
+
+
+# --------------------------------------------------------------------------------------------- #
+# fixtures and helpers
+# --------------------------------------------------------------------------------------------- #
+@pytest.fixture(scope="module")
+def env():
+    e = make_task_env(TASK, level="train", camera_size=128)
+    yield e
+    e.close()
+
+
+@pytest.fixture(scope="module")
+def env_l3():
+    e = make_task_env(TASK, level="L3", camera_size=128)
+    yield e
+    e.close()
+
+
+def find_seed(env, cond, start=0, tries=60):
+    """The first seed whose episode satisfies cond(extra) (resets the env to it)."""
+    for seed in range(start, start + tries):
+        env.reset(seed=seed)
+        if cond(env.unwrapped.episode.extra):
+            return seed
+    raise AssertionError("no such episode in the seeds tried")
+
+
+def zone_xy(base, lane: float, gap: float) -> np.ndarray:
+    """World xy of a square block in `lane` (rectangle frame y) whose leading face is `gap`
+    short of the line."""
+    lay = base.layout
+    return lay.world((lay.line_near - gap - BLOCK_HALF, lane))
+
+
+def put(base, name: str, xy, yaw: float = 0.0, z=None):
+    base.set_object_pose(base.actor(name), xy, yaw, z)
+
+
+def park(base, name: str):
+    """Back to the episode's start pose."""
+    x, y, yaw = base.episode.poses[name]
+    put(base, name, (x, y), yaw)
+
+
+def flags(base) -> dict[str, bool]:
+    return {k: bool(v[0]) for k, v in base.evaluate().items()}
+
+
+def sample_only(level: str, size=None, quantifier=None) -> SweepWithoutExceeding:
+    """An instance that can sample episodes (pure numpy) without building a scene."""
+    inst = SweepWithoutExceeding.__new__(SweepWithoutExceeding)
+    inst.level = level
+    inst.partition = load_partition(level)
+    inst.size = SweepWithoutExceeding.check_size(size)
+    inst.quantifier = SweepWithoutExceeding.check_quantifier(quantifier, size, level)
+    return inst
+
+
+def executed(rollout) -> int:
+    return sum(bool(p["executed"]) for p in rollout.primitive_infos)
+
+
+# --------------------------------------------------------------------------------------------- #
+# registration, docstring
+# --------------------------------------------------------------------------------------------- #
+def test_registered_and_documented():
+    assert tasks.TASKS[TASK] is SweepWithoutExceeding
+    assert SweepWithoutExceeding.ROBOT == "panda_spatula"
+    doc = SweepWithoutExceeding.__doc__
+    for section in ("**Task Description:**", "**Randomizations:**", "**Success Conditions:**", "**Subgoals:**"):
+        assert section in doc
+    lo, hi = SweepWithoutExceeding.SIZE_RANGE
+    assert lo == 1 and hi >= 5
+    assert 5 <= SweepWithoutExceeding.max_size_that_fits() < hi
+
+
+# --------------------------------------------------------------------------------------------- #
+# success rules on hand-made scenes
+# --------------------------------------------------------------------------------------------- #
+def test_not_solved_right_after_reset(env):
+    for seed in range(4):
+        env.reset(seed=seed)
+        f = flags(env.unwrapped)
+        assert not f["success"] and not f["fail"], (seed, f)
+        assert not any(v for k, v in f.items() if k.startswith("fail_"))
+
+
+def test_exact_count_then_too_many_is_latched(env):
+    find_seed(env, lambda ex: ex["quantifier"] == "one" and ex["num_blocks"] >= 2)
+    b = env.unwrapped
+    t0, t1 = b.objects_with_role("target")[:2]
+    # phase 1: one target in the zone -> success
+    put(b, t0, zone_xy(b, 0.04, 0.01))
+    f = flags(b)
+    assert f["success"] and not f["fail"]
+    assert int(b.task_state["num_swept"][0]) == 1
+    # phase 2: a second one -> too many (latched)
+    put(b, t1, zone_xy(b, -0.04, 0.01))
+    f = flags(b)
+    assert not f["success"] and f["fail"] and f["fail_too_many"]
+    # phase 3: taking it out again does not undo the failure
+    park(b, t1)
+    f = flags(b)
+    assert f["fail_too_many"] and not f["success"]
+
+
+def test_all_needs_every_target_in_order(env):
+    find_seed(env, lambda ex: ex["quantifier"] == "all" and ex["num_blocks"] >= 2)
+    b = env.unwrapped
+    targets = b.objects_with_role("target")
+    lanes = [0.04, -0.04, 0.0]
+    for i, name in enumerate(targets):
+        assert not flags(b)["success"]
+        put(b, name, zone_xy(b, lanes[i], 0.011))
+        f = flags(b)
+        assert not f["fail"], f
+        assert int(b.task_state["num_swept"][0]) == i + 1
+    assert flags(b)["success"]
+
+
+def test_any_means_at_least_one(env):
+    find_seed(env, lambda ex: ex["quantifier"] == "any" and ex["num_blocks"] >= 2)
+    b = env.unwrapped
+    t0, t1 = b.objects_with_role("target")[:2]
+    put(b, t0, zone_xy(b, 0.04, 0.01))
+    assert flags(b)["success"]
+    put(b, t1, zone_xy(b, -0.04, 0.01))
+    f = flags(b)
+    assert f["success"] and not f["fail"]
+
+
+def test_block_must_be_entirely_inside_and_at_rest(env):
+    find_seed(env, lambda ex: ex["quantifier"] in ("one", "any"))
+    b = env.unwrapped
+    t0 = b.objects_with_role("target")[0]
+    lay = b.layout
+    # straddling the open side: not in the zone
+    put(b, t0, lay.world((X_OPEN, 0.0)))
+    assert not flags(b)["success"]
+    # against a side bar, poking out of the zone sideways
+    put(b, t0, lay.world((lay.line_near - 0.03, Y_INNER - BLOCK_HALF / 2)))
+    assert not flags(b)["success"]
+    # carried over the zone at transit height: not placed, and not a failure either
+    put(b, t0, zone_xy(b, 0.0, 0.01), z=0.14)
+    f = flags(b)
+    assert not f["success"] and not f["fail"]
+    # in the zone but still sliding: not yet
+    put(b, t0, zone_xy(b, 0.0, 0.01))
+    b.actor(t0).set_linear_velocity(torch.tensor([[0.2, 0.0, 0.0]]))
+    assert not flags(b)["success"]
+    put(b, t0, zone_xy(b, 0.0, 0.01))
+    assert flags(b)["success"]
+
+
+def test_distractor_in_region_fails_and_is_latched(env):
+    find_seed(env, lambda ex: ex["quantifier"] in ("one", "any"))
+    b = env.unwrapped
+    d0 = b.objects_with_role("distractor")[0]
+    lay = b.layout
+    # just outside the open side: fine
+    put(b, d0, lay.world((X_OPEN - BLOCK_HALF - 0.003, 0.0)))
+    assert not flags(b)["fail"]
+    # poking into the region through the open side
+    put(b, d0, lay.world((X_OPEN - BLOCK_HALF + 0.004, 0.0)))
+    f = flags(b)
+    assert f["fail"] and f["fail_distractor_in_region"]
+    park(b, d0)
+    t0 = b.objects_with_role("target")[0]
+    put(b, t0, zone_xy(b, 0.04, 0.01))
+    f = flags(b)
+    assert f["fail_distractor_in_region"] and not f["success"]
+
+
+@pytest.mark.parametrize("where", ["on_line", "beyond_line", "touching_line"])
+def test_crossing_the_line_fails_and_is_latched(env, where):
+    find_seed(env, lambda ex: ex["quantifier"] in ("one", "any"))
+    b = env.unwrapped
+    t0 = b.objects_with_role("target")[0]
+    lay = b.layout
+    x = {"on_line": lay.line_x, "beyond_line": lay.line_x + 0.003 + BLOCK_HALF + 0.001,
+         "touching_line": lay.line_near - BLOCK_HALF + 0.001}[where]
+    put(b, t0, lay.world((x, 0.0)))
+    f = flags(b)
+    assert f["fail"] and f["fail_crossed_line"], (where, f)
+    put(b, t0, zone_xy(b, 0.0, 0.01))  # back in the zone: still failed
+    f = flags(b)
+    assert f["fail_crossed_line"] and not f["success"]
+
+
+def test_distractor_crossing_the_line_also_fails(env):
+    find_seed(env, lambda ex: True)
+    b = env.unwrapped
+    d0 = b.objects_with_role("distractor")[0]
+    put(b, d0, b.layout.world((b.layout.line_x, 0.03)))
+    f = flags(b)
+    assert f["fail_crossed_line"] and f["fail_distractor_in_region"]
+
+
+def test_block_off_the_workspace_fails(env):
+    find_seed(env, lambda ex: True)
+    b = env.unwrapped
+    d0 = b.objects_with_role("distractor")[0]
+    ws = b.workspace
+    put(b, d0, (ws.x_max + 0.02, 0.0))
+    f = flags(b)
+    assert f["fail"] and f["fail_off_workspace"]
+    park(b, d0)
+    assert flags(b)["fail_off_workspace"]
+
+
+def test_l3_demand_line_up_against_the_line(env_l3):
+    find_seed(env_l3, lambda ex: ex["quantifier"] in ("one", "any"))
+    b = env_l3.unwrapped
+    assert b.episode.template == PROMPT_TEMPLATE_L3
+    t0 = b.objects_with_role("target")[0]
+    # in the zone, but its leading face 2 cm short of the line: the L3 demand is not met
+    put(b, t0, zone_xy(b, 0.0, 0.02))
+    f = flags(b)
+    assert not f["success"] and not f["fail"] and not f["lined_up"]
+    # within 1.5 cm of the line (not crossing): met
+    put(b, t0, zone_xy(b, 0.0, LINE_UP_TOLERANCE - 0.004))
+    f = flags(b)
+    assert f["success"] and f["lined_up"]
+    # the same scene at train would not need it
+    put(b, t0, zone_xy(b, 0.0, 0.02))
+    b.level = "train"
+    try:
+        assert flags(b)["success"]
+    finally:
+        b.level = "L3"
+
+
+# --------------------------------------------------------------------------------------------- #
+# the oracle
+# --------------------------------------------------------------------------------------------- #
+@pytest.mark.parametrize("seed", [0, 2, 11])
+def test_oracle_solves_train(env, seed):
+    r = run_oracle(env, seed)
+    assert r.success, r.failure
+    assert executed(r) == env.unwrapped.horizon == r.horizon == r.num_keyframes
+    assert env.unwrapped.horizon <= env.unwrapped.max_primitives
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_oracle_solves_l3(env_l3, seed):
+    r = run_oracle(env_l3, seed)
+    assert r.success, r.failure
+    assert executed(r) == env_l3.unwrapped.horizon
+    assert bool(env_l3.unwrapped.evaluate()["lined_up"][0])
+
+
+def test_oracle_solves_a_larger_size():
+    e = make_task_env(TASK, level="train", size=4, quantifier="all", camera_size=128)
+    try:
+        r = run_oracle(e, 3)
+        assert e.unwrapped.horizon == 4
+        assert r.success, r.failure
+        assert executed(r) == 4
+    finally:
+        e.close()
+
+
+# --------------------------------------------------------------------------------------------- #
+# determinism and state
+# --------------------------------------------------------------------------------------------- #
+def test_same_seed_same_scene_prompt_and_oracle(env):
+    seed = 2
+    runs = []
+    for _ in range(2):
+        env.reset(seed=seed)
+        b = env.unwrapped
+        poses = {a.name: a.pose.raw_pose[0].numpy().copy() for a in b.scene_objects}
+        text, meta = b.prompt.text, b.episode.meta()
+        r = run_oracle(env, seed)
+        runs.append((poses, text, meta, r.actions))
+    (p1, t1, m1, a1), (p2, t2, m2, a2) = runs
+    assert p1.keys() == p2.keys()
+    for k in p1:
+        np.testing.assert_array_equal(p1[k], p2[k])
+    assert t1 == t2 and m1 == m2
+    assert a1 == a2 and len(a1) >= 1
+    env.reset(seed=seed + 1)
+    assert env.unwrapped.episode.meta() != m1
+
+
+def test_state_dict_round_trip_mid_episode(env):
+    seed = find_seed(env, lambda ex: ex["num_to_sweep"] >= 2)
+    b = env.unwrapped
+    env.step(b.oracle_action())
+    assert int(b.task_state["num_swept"][0]) == 1
+    state = b.get_state_dict()
+    poses = {n: b.xy(n).copy() for n in b._blocks}
+    next_action = b.oracle_action()
+    # wreck the scene: a distractor in the region latches a failure, a target leaves the zone
+    d0 = b.objects_with_role("distractor")[0]
+    swept = [n for n in b.objects_with_role("target") if b._zone_flags(b.block_states())["in_zone"][b._blocks.index(n)]]
+    put(b, d0, zone_xy(b, 0.0, 0.01))
+    park(b, swept[0])
+    f = flags(b)
+    assert f["fail_distractor_in_region"] and int(b.task_state["num_swept"][0]) == 0
+    b.set_state_dict(state)
+    assert not bool(b.task_state["fail_distractor_in_region"][0])
+    assert int(b.task_state["num_swept"][0]) == 1
+    for n, xy in poses.items():
+        np.testing.assert_allclose(b.xy(n), xy, atol=1e-6)
+    f = flags(b)
+    assert not f["fail"] and int(b.task_state["num_swept"][0]) == 1
+    again = b.oracle_action()
+    for k in next_action:
+        np.testing.assert_allclose(again[k], next_action[k], atol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------- #
+# the prompt
+# --------------------------------------------------------------------------------------------- #
+def test_prompt_assets_rendered(env, env_l3):
+    for e, template in ((env, PROMPT_TEMPLATE), (env_l3, PROMPT_TEMPLATE_L3)):
+        e.reset(seed=2)
+        b = e.unwrapped
+        prompt = b.prompt
+        assert prompt.template == template
+        q = b.episode.extra["quantifier"]
+        assert q in QUANTIFIERS
+        assert prompt.text == template.format(quantifier=q, object="{object}", bounds="{bounds}",
+                                              constraint="{constraint}")
+        images = {name for kind, name in prompt.segments() if kind == "image"}
+        assert images == {"object", "bounds", "constraint"} == set(prompt.assets)
+        shown = {"object": "small_block", "bounds": "three_sided_rectangle", "constraint": "constraint_line"}
+        for name, asset in prompt.assets.items():
+            assert asset.kind == "object" and asset.objects[0].shape == shown[name]
+            (seg_id,) = asset.segmentation_ids
+            for view in ("front", "top"):
+                rgb, seg = asset.images[view]["rgb"], asset.images[view]["segmentation"]
+                assert rgb.shape == (128, 128, 3) and rgb.std() > 1.0
+                assert (seg == seg_id).sum() > 0, (name, view)
+        assert prompt.assets["object"].objects[0].texture == b.episode.extra["textures"]["target"]
+
+
+def test_prompt_words_over_many_episodes():
+    seen = set()
+    for seed in range(40):
+        ep = sample_only("train")._sample_episode(np.random.RandomState(seed))
+        q, n = ep.words["quantifier"], ep.extra["num_blocks"]
+        seen.add(q)
+        assert ep.template == PROMPT_TEMPLATE
+        assert q in QUANTIFIERS and (q in ("any", "all") or {"one": 1, "two": 2, "three": 3}[q] <= n)
+        assert ep.horizon == ep.extra["num_to_sweep"] == (n if q == "all" else {"any": 1, "one": 1, "two": 2,
+                                                                                "three": 3}[q])
+        assert n in (1, 2, 3)
+    assert seen == set(QUANTIFIERS)
+
+
+# --------------------------------------------------------------------------------------------- #
+# levels
+# --------------------------------------------------------------------------------------------- #
+def _role_textures(ep):
+    out = set()
+    for o in ep.objects:
+        role = "dragged" if o.shape == "small_block" else "base"
+        out.add((role, o.texture))
+    return out
+
+
+def test_l2_uses_swapped_texture_sets():
+    train, l2 = load_partition("train"), load_partition("L2")
+    for seed in range(25):
+        ep = sample_only("L2")._sample_episode(np.random.RandomState(seed))
+        pairs = _role_textures(ep)
+        assert pairs <= l2.role_texture_pairs()
+        assert not pairs & train.role_texture_pairs()
+        tex = ep.extra["textures"]
+        assert tex["target"] != tex["distractor"] and tex["bounds"] != tex["constraint"]
+    for seed in range(10):
+        assert _role_textures(sample_only("train")._sample_episode(np.random.RandomState(seed))) \
+            <= train.role_texture_pairs()
+
+
+def test_l3_prompt_carries_the_demand():
+    for seed in range(10):
+        ep = sample_only("L3", size=5)._sample_episode(np.random.RandomState(seed))
+        assert ep.template == PROMPT_TEMPLATE_L3 and "line them up against {constraint}" in ep.template
+        assert ep.extra["demand"] == "line_up"
+        assert ep.words["quantifier"] != "all" and ep.horizon <= 3
+        ep = sample_only("L1")._sample_episode(np.random.RandomState(seed))
+        assert ep.template == PROMPT_TEMPLATE and ep.extra["demand"] is None
+
+
+# --------------------------------------------------------------------------------------------- #
+# bad input
+# --------------------------------------------------------------------------------------------- #
+def test_bad_input_is_refused():
+    with pytest.raises(ValueError, match="valid levels: train, L1, L2, L3"):
+        SweepWithoutExceeding(level="L9")
+    with pytest.raises(ValueError, match=r"valid range is \[1, 8\]"):
+        SweepWithoutExceeding(size=0)
+    with pytest.raises(ValueError, match=r"valid range is \[1, 8\]"):
+        SweepWithoutExceeding(size=9)
+    fits = SweepWithoutExceeding.max_size_that_fits()
+    with pytest.raises(ValueError, match=f"maximum that fits is {fits}"):
+        SweepWithoutExceeding(size=fits + 1)
+    with pytest.raises(ValueError, match="valid quantifiers: any, one, two, three, all"):
+        SweepWithoutExceeding(quantifier="some")
+    with pytest.raises(ValueError, match="only num_blocks=2"):
+        SweepWithoutExceeding(quantifier="three", size=2)
+    with pytest.raises(ValueError, match="at L3"):
+        SweepWithoutExceeding(quantifier="all", size=5, level="L3")
+    with pytest.raises(ValueError, match="panda_spatula"):
+        SweepWithoutExceeding(robot_uids="panda")
