@@ -47,6 +47,8 @@ $(STAMP): pyproject.toml | $(VENV)/bin/python
 
 demo: setup
 	$(PY) -m cotd_maniskill.demo
+	$(PY) -m cotd_maniskill.gen_demos
+	$(PY) -m cotd_maniskill.inspect data/demos --out outputs/demo/demos_contact_sheet.png
 
 test: setup
 	$(PY) -m pytest -q

@@ -21,12 +21,18 @@ import numpy as np
 import sapien
 import torch
 from gymnasium import spaces
+from threadpoolctl import threadpool_limits
 from transforms3d.quaternions import mat2quat
 
 from cotd_maniskill.assets.shapes import ALL_SHAPES
 from cotd_maniskill.spatula import BLADE_SIZE
 from cotd_maniskill.tabletop_env import REST_QPOS
 from cotd_maniskill.workspace import TRANSIT_HEIGHT
+
+# mplib inverts 4x4 matrices through numpy at every plan: with multi-threaded OpenBLAS each
+# inversion wakes its threads, ~3 ms instead of 7 us on a busy 2-core machine (0.3 s per
+# episode). Only numpy's BLAS is limited (torch's OpenMP threads are left alone).
+threadpool_limits(1, user_api="blas")
 
 GRIPPER_OPEN = 1.0
 GRIPPER_CLOSED = -1.0

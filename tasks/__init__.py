@@ -17,7 +17,18 @@ for _module in TASK_MODULES:
             TASKS[_obj.TASK_ID] = _obj
 
 
+#: Short names (VIMA-Bench's task suites) accepted wherever a task id is.
+TASK_ALIASES = {
+    "rearrange": "RearrangeThenRestore-v1",
+    "reasoning": "PickInOrderThenRestore-v1",
+    "constraints": "SweepWithoutExceeding-v1",
+}
+
+
 def check_task_id(task_id: str) -> str:
+    """The task id for an id or a short alias; unknown names list the valid ones."""
+    task_id = TASK_ALIASES.get(task_id, task_id)
     if task_id not in TASKS:
-        raise ValueError(f"unknown task {task_id!r}; valid tasks: {sorted(TASKS)}")
+        raise ValueError(f"unknown task {task_id!r}; valid tasks: {sorted(TASKS)} "
+                         f"(or the aliases {sorted(TASK_ALIASES)})")
     return task_id

@@ -4,18 +4,20 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Sequence
 
 import gymnasium as gym
 import numpy as np
 
 from cotd_maniskill.primitives import PrimitiveActionWrapper
+from cotd_maniskill.tabletop_env import VIEWS
 from tasks import check_task_id
 
 
 def make_task_env(task_id: str, *, level: str = "train", size: int | None = None,
                   camera_size: int = 128, obs_mode: str = "state", **kwargs) -> PrimitiveActionWrapper:
     """A task env in pd_joint_pos behind the primitive wrapper (one step = one primitive)."""
-    check_task_id(task_id)
+    task_id = check_task_id(task_id)
     env = gym.make(task_id, level=level, size=size, camera_size=camera_size, obs_mode=obs_mode,
                    control_mode="pd_joint_pos", **kwargs)
     return PrimitiveActionWrapper(env)
@@ -30,6 +32,7 @@ class OracleRollout:
     primitive_infos: list[dict] = field(default_factory=list)
     keyframe_steps: list[int] = field(default_factory=list)  # control step after each executed primitive
     keyframes: list[dict] = field(default_factory=list)  # rendered views: initial scene, then one per keyframe
+    prompt: object = None  # the episode's MultimodalPrompt, rendered right after reset (with `render`)
     failure: str | None = None
     seconds: float = 0.0
 
@@ -38,17 +41,19 @@ class OracleRollout:
         return len(self.keyframe_steps)
 
 
-def run_oracle(env: PrimitiveActionWrapper, seed: int, render: bool = False) -> OracleRollout:
+def run_oracle(env: PrimitiveActionWrapper, seed: int, render: bool = False,
+               views: Sequence[str] = VIEWS) -> OracleRollout:
     """Reset with `seed`, then act with the task's oracle until success, failure, or budget.
 
-    A keyframe is the scene after each executed primitive; with `render`, both views of the
-    initial scene and of every keyframe are rendered (nothing is rendered in between)."""
+    A keyframe is the scene after each executed primitive; with `render`, the prompt's images
+    and `views` of the initial scene and of every keyframe are rendered (nothing in between)."""
     t0 = time.perf_counter()
     env.reset(seed=seed)
     base = env.unwrapped
     rollout = OracleRollout(seed=seed, success=False, horizon=base.horizon)
     if render:
-        rollout.keyframes.append(base.render_views())
+        rollout.prompt = base.prompt
+        rollout.keyframes.append(base.render_views(views))
     control_steps = 0
     info = base.get_info()
     while True:
@@ -64,7 +69,7 @@ def run_oracle(env: PrimitiveActionWrapper, seed: int, render: bool = False) -> 
         if prim["executed"]:
             rollout.keyframe_steps.append(control_steps)
             if render:
-                rollout.keyframes.append(base.render_views())
+                rollout.keyframes.append(base.render_views(views))
         if bool(info["success"][0]):
             break
         if "fail" in info and bool(info["fail"][0]):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 import pytest
+import torch
 
 import cotd_maniskill  # noqa: F401  (registers CotdTabletop-v1)
 from cotd_maniskill.primitives import PrimitiveActionWrapper
@@ -36,3 +37,13 @@ def make_tabletop():
     yield make
     for env in envs:
         env.close()
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Tiny models run several times faster on one thread than on two contended cores (on a
+    loaded 2-core machine two threads were 5x slower)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -1,0 +1,254 @@
+"""The semantic alignment module S(x_0, x_i, P) (reference §C.2, Pseudocode 1), the mask
+decoder D(z_align) of its pre-training (Algorithm 1, first stage; dropped afterwards) and a
+done / progress head on z_align, so that a closed loop knows when the chain is finished.
+
+- `SemanticAlignment.forward(obs0_tokens, obs0_mask, obs_tokens, obs_mask, prompt_tokens,
+  prompt_mask) -> z_align (B, D)`;
+- `MaskDecoder(z_align) -> logits (B, V, H, W)` of the residual mask to the next keyframe;
+- `ProgressHead(z_align) -> (done_logit (B,), progress (B,) in [0, 1])`;
+- `AlignmentModel`: encoder + S + both heads; `forward(batch) -> (loss, info)` is the
+  pre-training step on `cotd_maniskill.dataset.KeyframeDataset` batches.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from safetensors.torch import load_model, save_model
+
+from agents.config import (PART_CONFIGS, AlignmentConfig, ConfigBase, MaskDecoderConfig, ProgressHeadConfig,
+                           check_embed_dims)
+from agents.encoder import MultimodalEncoder
+from agents.layers import CrossAttentionBlock, SelfAttentionBlock, concat_packed, last_token, pack, mlp
+
+
+class FusionModule(nn.Module):
+    """The reference's fusion module: causal self-attention blocks over a packed sequence."""
+
+    def __init__(self, dim: int, layers: int, heads: int, mlp_ratio: float, dropout: float):
+        super().__init__()
+        self.blocks = nn.ModuleList(SelfAttentionBlock(dim, heads, mlp_ratio, dropout, causal=True)
+                                    for _ in range(layers))
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        for block in self.blocks:
+            x = block(x, mask)
+        return self.norm(x)
+
+
+class CrossModule(nn.Module):
+    """The reference's cross-attention module: blocks of causal self-attention over the
+    queries and cross-attention to the keys/values."""
+
+    def __init__(self, dim: int, layers: int, heads: int, mlp_ratio: float, dropout: float):
+        super().__init__()
+        self.blocks = nn.ModuleList(CrossAttentionBlock(dim, heads, mlp_ratio, dropout, causal=True)
+                                    for _ in range(layers))
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, q, q_mask, kv, kv_mask) -> torch.Tensor:
+        for block in self.blocks:
+            q = block(q, kv, q_mask, kv_mask)
+        return self.norm(q)
+
+
+class SemanticAlignment(nn.Module):
+    """S(x_0, x_i, P) as Pseudocode 1. Token sequences are packed per sample ([real tokens of
+    the first part, real tokens of the second, padding]), so a sample's z_align does not depend
+    on the padding of the rest of its batch.
+
+        initial = fusion([obs0, prompt] + pos);  current = fusion([obs, prompt] + pos)
+        contrast = cross(q=initial, kv=current)
+        progress = progress_fusion([contrast, prompt])
+        align = cross(q=obs, kv=progress);        z_align = align[last real token]
+
+    The fusion module is shared by the initial and the current stream; the progress fusion and
+    the two cross-attention modules have their own weights."""
+
+    def __init__(self, cfg: AlignmentConfig):
+        super().__init__()
+        self.cfg = cfg
+        d, args = cfg.embed_dim, (cfg.mlp_ratio, cfg.dropout)
+        self.pos_embd = nn.Parameter(torch.randn(1, cfg.max_tokens, d) * 0.02)
+        self.fusion = FusionModule(d, cfg.fusion_layers, cfg.fusion_heads, *args)
+        self.contrast = CrossModule(d, cfg.cross_layers, cfg.cross_heads, *args)
+        self.progress_fusion = FusionModule(d, cfg.fusion_layers, cfg.fusion_heads, *args)
+        self.align = CrossModule(d, cfg.cross_layers, cfg.cross_heads, *args)
+
+    def _with_pos(self, x: torch.Tensor) -> torch.Tensor:
+        if x.shape[1] > self.cfg.max_tokens:
+            raise ValueError(f"{x.shape[1]} observation + prompt tokens exceed AlignmentConfig.max_tokens "
+                             f"({self.cfg.max_tokens})")
+        return x + self.pos_embd[:, : x.shape[1]]
+
+    def forward(self, obs0_tokens, obs0_mask, obs_tokens, obs_mask, prompt_tokens, prompt_mask) -> torch.Tensor:
+        initial, initial_mask = concat_packed(obs0_tokens, obs0_mask, prompt_tokens, prompt_mask)
+        initial_attn = self.fusion(self._with_pos(initial), initial_mask)
+        current, current_mask = concat_packed(obs_tokens, obs_mask, prompt_tokens, prompt_mask)
+        current_attn = self.fusion(self._with_pos(current), current_mask)
+        contrast = self.contrast(initial_attn, initial_mask, current_attn, current_mask)
+        contrast_cat, contrast_mask = concat_packed(contrast, initial_mask, prompt_tokens, prompt_mask)
+        progress = self.progress_fusion(contrast_cat, contrast_mask)
+        query, query_mask = pack(obs_tokens, obs_mask)
+        align = self.align(query, query_mask, progress, contrast_mask)
+        return last_token(align, query_mask)
+
+
+class MaskDecoder(nn.Module):
+    """D(z_align): logits (B, V, H, W) of the residual mask between adjacent keyframes.
+    z -> start_size^2 map, then (upsample x2, 3x3 conv, GroupNorm, SiLU) until image_size,
+    then a 3x3 conv to one channel per view."""
+
+    def __init__(self, cfg: MaskDecoderConfig):
+        super().__init__()
+        self.cfg = cfg
+        c = cfg.channels
+        self.fc = nn.Linear(cfg.embed_dim, c * cfg.start_size ** 2)
+        layers: list[nn.Module] = []
+        for _ in range(int(math.log2(cfg.image_size // cfg.start_size))):
+            c_out = max(c // 2, cfg.min_channels)
+            layers += [nn.Upsample(scale_factor=2, mode="nearest"), nn.Conv2d(c, c_out, 3, padding=1),
+                       nn.GroupNorm(math.gcd(8, c_out), c_out), nn.SiLU()]
+            c = c_out
+        self.up = nn.Sequential(*layers)
+        self.head = nn.Conv2d(c, cfg.num_views, 3, padding=1)
+
+    def forward(self, z_align: torch.Tensor) -> torch.Tensor:
+        s = self.cfg.start_size
+        x = F.silu(self.fc(z_align)).view(z_align.shape[0], -1, s, s)
+        return self.head(self.up(x))
+
+    def loss(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """BCE against the target residual mask (B, V, H, W) bool, changed pixels weighted by
+        `pos_weight`."""
+        if target.shape != logits.shape:
+            raise ValueError(f"residual mask target {tuple(target.shape)} vs decoder output {tuple(logits.shape)} "
+                             f"(MaskDecoderConfig.image_size / num_views)")
+        pos_weight = torch.tensor(self.cfg.pos_weight, device=logits.device)
+        return F.binary_cross_entropy_with_logits(logits, target.float(), pos_weight=pos_weight)
+
+
+class ProgressHead(nn.Module):
+    """z_align -> (done_logit (B,), progress (B,) in [0, 1]): whether x_i is the chain's last
+    keyframe, and i / K."""
+
+    def __init__(self, cfg: ProgressHeadConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.net = mlp([cfg.embed_dim, cfg.hidden, cfg.hidden, 2])
+
+    def forward(self, z_align: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.net(z_align)
+        return out[:, 0], torch.sigmoid(out[:, 1])
+
+    @staticmethod
+    def loss(done_logit, progress, done_target, progress_target) -> torch.Tensor:
+        """BCE on done plus squared error on progress."""
+        return (F.binary_cross_entropy_with_logits(done_logit, done_target.float())
+                + F.mse_loss(progress, progress_target.float()))
+
+
+#: as `cotd_maniskill.dataset.RESIDUAL_THRESHOLD`: an rgb change above it counts as a residual.
+RESIDUAL_THRESHOLD = 8
+
+
+def _residual(rgb_a, rgb_b, seg_a, seg_b, threshold: int) -> torch.Tensor:
+    """Where frame b differs from frame a, as `cotd_maniskill.dataset.residual_mask` (not
+    imported: `cotd_maniskill` loads the simulator on import)."""
+    diff = (rgb_a.to(torch.int16) - rgb_b.to(torch.int16)).abs().amax(dim=-3)
+    return (diff > threshold) | (seg_a != seg_b)
+
+
+class AlignmentModel(nn.Module):
+    """The first stage of Algorithm 1: the multimodal encoder, S, the mask decoder and the
+    done / progress head. `cfgs` = {part: config} (e.g. `preset_configs("cpu-tiny")`; parts
+    other than the six used here are ignored).
+
+    Checkpoints (`save_pretrained` / `from_pretrained`): config.json ({part: fields}),
+    model.safetensors (through `safetensors.torch.save_model`: the object encoder is shared by
+    the prompt and the observation encoders, and T5 ties its embeddings, so the state dict has
+    tensors that share memory) and tokenizer/ (the prompt tokenizer)."""
+
+    PARTS = ("object_encoder", "prompt_encoder", "observation", "alignment", "mask_decoder", "progress_head")
+
+    def __init__(self, cfgs: dict[str, ConfigBase]):
+        super().__init__()
+        missing = [p for p in self.PARTS if p not in cfgs]
+        if missing:
+            raise ValueError(f"AlignmentModel needs configs of {missing}")
+        self.cfgs = {p: cfgs[p] for p in self.PARTS}
+        check_embed_dims(self.cfgs)
+        self.encoder = MultimodalEncoder(cfgs["object_encoder"], cfgs["prompt_encoder"], cfgs["observation"])
+        self.alignment = SemanticAlignment(cfgs["alignment"])
+        self.mask_decoder = MaskDecoder(cfgs["mask_decoder"])
+        self.progress_head = ProgressHead(cfgs["progress_head"])
+
+    def align(self, x0, seg0, x, seg, end_effector, prompts, object_ids=None):
+        """z_align (B, D) of S(x_0, x, P) and the prompt tokens (B, L, D) with their mask."""
+        prompt_tokens, prompt_mask = self.encoder.encode_prompt(prompts)
+        obs0, obs0_mask = self.encoder.encode_observation(x0, seg0, end_effector, object_ids)
+        obs, obs_mask = self.encoder.encode_observation(x, seg, end_effector, object_ids)
+        return self.alignment(obs0, obs0_mask, obs, obs_mask, prompt_tokens, prompt_mask), prompt_tokens, prompt_mask
+
+    def forward(self, batch: dict, residual_threshold: int = RESIDUAL_THRESHOLD) -> tuple[torch.Tensor, dict[str, float]]:
+        """Pre-training loss on a `KeyframeDataset` batch (step i of K): S(x_0, x_{i-1}) and
+        S(x_0, x_i) each predict the residual mask to the following keyframe (x_i, resp.
+        x_{i+1}; none after the last), whether the chain is done and the progress."""
+        device = self.mask_decoder.fc.weight.device
+        t = {k: batch[k].to(device) for k in ("x0", "seg0", "x_prev", "seg_prev", "x_cur", "seg_cur", "x_next",
+                                             "seg_next", "residual_mask", "is_last", "step", "horizon",
+                                             "end_effector")}
+        b = t["x0"].shape[0]
+        object_ids = [list(o) for o in batch["objects"]] * 2 if "objects" in batch else None
+
+        def both(prev, cur):  # the two streams as one batch of 2B: [x_{i-1} ..., x_i ...]
+            return torch.cat([prev, cur])
+
+        z, _, _ = self.align(both(t["x0"], t["x0"]), both(t["seg0"], t["seg0"]), both(t["x_prev"], t["x_cur"]),
+                             both(t["seg_prev"], t["seg_cur"]), both(t["end_effector"], t["end_effector"]),
+                             list(batch["prompt"]) * 2, object_ids)
+        next_mask = _residual(t["x_cur"], t["x_next"], t["seg_cur"], t["seg_next"], residual_threshold)
+        next_mask &= ~t["is_last"].view(-1, 1, 1, 1)
+        mask_target = both(t["residual_mask"], next_mask)
+        done_target = both(torch.zeros_like(t["is_last"]), t["is_last"])
+        k = t["horizon"].float()
+        progress_target = both((t["step"] - 1).float() / k, t["step"].float() / k)
+
+        mask_loss = self.mask_decoder.loss(self.mask_decoder(z), mask_target)
+        done_logit, progress = self.progress_head(z)
+        progress_loss = self.progress_head.loss(done_logit, progress, done_target, progress_target)
+        loss = mask_loss + self.progress_head.cfg.loss_weight * progress_loss
+        info = {"loss": loss.item(), "mask_loss": mask_loss.item(), "progress_loss": progress_loss.item(),
+                "done_acc": ((done_logit > 0) == done_target).float().mean().item(), "batch": 2 * b}
+        return loss, info
+
+    def save_pretrained(self, path: str | os.PathLike) -> Path:
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        (path / "config.json").write_text(json.dumps({p: c.to_dict() for p, c in self.cfgs.items()}, indent=2))
+        save_model(self, str(path / "model.safetensors"))
+        self.encoder.prompt.tokenizer.save_pretrained(path / "tokenizer")
+        return path
+
+    @classmethod
+    def from_pretrained(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> "AlignmentModel":
+        """Rebuild from `save_pretrained`'s directory. A model made with `text_encoder_path`
+        needs that directory again (the T5 is built from it, then its weights are replaced)."""
+        path = Path(path)
+        data = json.loads((path / "config.json").read_text())
+        unknown = sorted(set(data) - set(PART_CONFIGS))
+        if unknown:
+            raise ValueError(f"{path / 'config.json'}: unknown parts {unknown}")
+        cfgs = {p: PART_CONFIGS[p].from_dict(d) for p, d in data.items()}
+        cfgs["prompt_encoder"] = cfgs["prompt_encoder"].replace(tokenizer_path=str(path / "tokenizer"))
+        model = cls(cfgs)
+        load_model(model, str(path / "model.safetensors"), device=str(device))
+        return model.to(device)

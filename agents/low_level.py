@@ -1,0 +1,264 @@
+"""Low-level foundation model p_psi(a | x_{i,t}, g_i) of CoTDiffusion (reference: Algorithm 1,
+"Training of Goal-conditioned Foundation Model"; §E.2): the action that takes the current
+observation towards the (generated) subgoal image.
+
+    obs, goal images --(one shared visual encoder)--> visual tokens
+    [readout + end-effector one-hot, obs tokens] --(cross-attention to goal tokens)--> feature
+    feature --> `gcbc` (an MLP regressing the normalised action; §E.2: 5 layers)
+             or `dp`   (a diffusion policy: DDPM-trained MLP denoiser over the normalised
+                        action, sampled by DDIM)
+
+§E.2 fuses the two images by "treating the subgoal and observation tokens as keys and queries
+into a cross-attention block": observation tokens query, subgoal tokens are keys and values
+(3 blocks, 8 heads at the paper's size). The visual encoder is a small ViT (patchify conv,
+position and view embeddings, transformer layers); both views' tokens are concatenated, front
+then top. Actions are primitives (pose0 x, y, yaw, pose1 x, y, yaw), normalised by
+`agents.normalizer.ActionNormalizer`, whose statistics are saved with the weights.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from diffusers import DDIMScheduler, DDPMScheduler
+from diffusers.models.embeddings import TimestepEmbedding, Timesteps
+from torch import nn
+
+from agents.normalizer import MODES, ActionNormalizer
+from agents.planner import (Config, OptimConfig, _merge, _positive_int, _preset, _require, load_checkpoint,
+                            save_checkpoint)
+
+HEADS = ("gcbc", "dp")
+
+
+@dataclass
+class LowLevelConfig(Config):
+    """The low-level model; the defaults are the `paper` preset (§E.2: width 768 as the ViT,
+    4 ViT layers, 3 cross-attention blocks x 8 heads, a 5-layer MLP). `heads` serves both the
+    encoder and the fusion blocks (the paper's ViT has 24); `mlp_layers` counts the Linear layers of the gcbc head;
+    `dp_*` configure the diffusion-policy head (diffusion_policy's 100 DDPM steps for training,
+    10 DDIM steps for sampling)."""
+
+    head: str = "gcbc"
+    num_views: int = 2
+    image_size: int = 128
+    patch_size: int = 16
+    dim: int = 768
+    heads: int = 8
+    encoder_layers: int = 4
+    fusion_blocks: int = 3
+    mlp_layers: int = 5
+    mlp_hidden: int = 1024
+    dropout: float = 0.0
+    action_dim: int = 6
+    angle_dims: tuple[int, ...] = (2, 5)
+    normalizer: str = "minmax"
+    num_end_effectors: int = 2
+    dp_hidden: int = 1024
+    dp_layers: int = 5
+    dp_train_timesteps: int = 100
+    dp_inference_steps: int = 10
+    dp_beta_schedule: str = "squaredcos_cap_v2"
+    optim: OptimConfig = field(default_factory=lambda: OptimConfig(warmup_steps=500, total_steps=500_000,
+                                                                     batch_size=64))
+
+    def __post_init__(self):
+        name = type(self).__name__
+        _require(self.head in HEADS, name, "head", f"must be one of {HEADS}, got {self.head!r}")
+        for key in ("num_views", "image_size", "patch_size", "dim", "heads", "encoder_layers", "fusion_blocks",
+                    "mlp_layers", "mlp_hidden", "action_dim", "num_end_effectors", "dp_hidden", "dp_layers",
+                    "dp_train_timesteps", "dp_inference_steps"):
+            _positive_int(self, key)
+        _require(self.image_size % self.patch_size == 0, name, "patch_size",
+                 f"{self.patch_size} must divide image_size {self.image_size}")
+        _require(self.dim % self.heads == 0, name, "heads", f"{self.heads} must divide dim {self.dim}")
+        _require(0 <= self.dropout < 1, name, "dropout", f"must be in [0, 1), got {self.dropout!r}")
+        _require(all(isinstance(d, int) and 0 <= d < self.action_dim for d in self.angle_dims)
+                 and len(set(self.angle_dims)) == len(self.angle_dims), name, "angle_dims",
+                 f"must be distinct dims of 0..{self.action_dim - 1}, got {self.angle_dims!r}")
+        _require(self.normalizer in MODES, name, "normalizer", f"must be one of {MODES}, got {self.normalizer!r}")
+        _require(self.dp_inference_steps <= self.dp_train_timesteps, name, "dp_inference_steps",
+                 f"{self.dp_inference_steps} must be <= dp_train_timesteps {self.dp_train_timesteps}")
+        _require(self.dp_beta_schedule in ("linear", "scaled_linear", "squaredcos_cap_v2"), name,
+                 "dp_beta_schedule",
+                 f"must be linear, scaled_linear or squaredcos_cap_v2, got {self.dp_beta_schedule!r}")
+        _require(isinstance(self.optim, OptimConfig), name, "optim", "must be an OptimConfig")
+
+    @classmethod
+    def from_preset(cls, preset: str, **overrides) -> "LowLevelConfig":
+        """The preset's config with `overrides` (nested dicts merge: optim=dict(lr=...))."""
+        return cls.from_dict(_merge(_preset(preset)["low_level"], overrides))
+
+
+def _transformer_layer(cfg: LowLevelConfig, decoder: bool) -> nn.Module:
+    layer = nn.TransformerDecoderLayer if decoder else nn.TransformerEncoderLayer
+    return layer(cfg.dim, cfg.heads, 4 * cfg.dim, cfg.dropout, activation="gelu", batch_first=True, norm_first=True)
+
+
+class VisualEncoder(nn.Module):
+    """V_psi: uint8 images (B, V, 3, H, W) -> visual tokens (B, V * (H/p) * (W/p), dim)."""
+
+    def __init__(self, cfg: LowLevelConfig):
+        super().__init__()
+        self.cfg = cfg
+        patches = (cfg.image_size // cfg.patch_size) ** 2
+        self.patchify = nn.Conv2d(3, cfg.dim, cfg.patch_size, stride=cfg.patch_size)
+        self.pos_embed = nn.Parameter(torch.randn(1, 1, patches, cfg.dim) * 0.02)
+        self.view_embed = nn.Parameter(torch.randn(1, cfg.num_views, 1, cfg.dim) * 0.02)
+        self.layers = nn.TransformerEncoder(_transformer_layer(cfg, decoder=False), cfg.encoder_layers,
+                                            enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(cfg.dim)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        cfg = self.cfg
+        expected = (cfg.num_views, 3, cfg.image_size, cfg.image_size)
+        if images.dtype != torch.uint8 or images.ndim != 5 or tuple(images.shape[1:]) != expected:
+            raise ValueError(f"expected uint8 images (B, {', '.join(map(str, expected))}), got "
+                             f"{images.dtype} {tuple(images.shape)}")
+        b, v = images.shape[:2]
+        x = images.flatten(0, 1).float() / 127.5 - 1.0
+        tokens = self.patchify(x).flatten(2).transpose(1, 2).reshape(b, v, -1, cfg.dim)
+        tokens = (tokens + self.pos_embed + self.view_embed).flatten(1, 2)
+        return self.norm(self.layers(tokens))
+
+
+class CrossAttentionFusion(nn.Module):
+    """Fuse observation and subgoal tokens: a readout token carrying the end-effector one-hot and
+    the observation tokens attend to each other and, by cross-attention, to the subgoal tokens;
+    the readout token's output is the feature."""
+
+    def __init__(self, cfg: LowLevelConfig):
+        super().__init__()
+        self.num_end_effectors = cfg.num_end_effectors
+        self.readout = nn.Parameter(torch.randn(1, 1, cfg.dim) * 0.02)
+        self.end_effector = nn.Linear(cfg.num_end_effectors, cfg.dim, bias=False)
+        self.blocks = nn.ModuleList(_transformer_layer(cfg, decoder=True) for _ in range(cfg.fusion_blocks))
+        self.norm = nn.LayerNorm(cfg.dim)
+
+    def forward(self, obs_tokens: torch.Tensor, goal_tokens: torch.Tensor, end_effector: torch.Tensor):
+        end_effector = end_effector.long()
+        if end_effector.shape != obs_tokens.shape[:1] or not bool(
+                ((end_effector >= 0) & (end_effector < self.num_end_effectors)).all()):
+            raise ValueError(f"end_effector must be (B,) ints in [0, {self.num_end_effectors}), got {end_effector}")
+        one_hot = F.one_hot(end_effector, self.num_end_effectors).to(obs_tokens.dtype)
+        readout = self.readout + self.end_effector(one_hot)[:, None]
+        x = torch.cat([readout, obs_tokens], dim=1)
+        for block in self.blocks:
+            x = block(x, goal_tokens)
+        return self.norm(x[:, 0])
+
+
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.Mish())
+    return nn.Sequential(*layers)
+
+
+class GCBCHead(nn.Module):
+    """Goal-conditioned behaviour cloning: an MLP regressing the normalised action (MSE). It is
+    deterministic; `generator` is there only to share `DiffusionHead`'s interface."""
+
+    def __init__(self, cfg: LowLevelConfig, out_dim: int):
+        super().__init__()
+        self.mlp = _mlp([cfg.dim] + [cfg.mlp_hidden] * (cfg.mlp_layers - 1) + [out_dim])
+
+    def loss(self, feature: torch.Tensor, target: torch.Tensor, generator=None) -> torch.Tensor:
+        return F.mse_loss(self.mlp(feature), target)
+
+    def predict(self, feature: torch.Tensor, generator=None) -> torch.Tensor:
+        return self.mlp(feature)
+
+
+class DiffusionHead(nn.Module):
+    """Diffusion policy over the normalised action vector: eps_psi(a_k, k | feature), an MLP on
+    [a_k, feature, time embedding], trained with DDPM's epsilon loss and sampled by DDIM."""
+
+    def __init__(self, cfg: LowLevelConfig, out_dim: int):
+        super().__init__()
+        self.out_dim = out_dim
+        self.inference_steps = cfg.dp_inference_steps
+        self.time_proj = Timesteps(cfg.dp_hidden, flip_sin_to_cos=True, downscale_freq_shift=0)
+        self.time_embed = TimestepEmbedding(cfg.dp_hidden, cfg.dp_hidden)
+        self.denoiser = _mlp([out_dim + cfg.dim + cfg.dp_hidden] + [cfg.dp_hidden] * (cfg.dp_layers - 1) + [out_dim])
+        schedule = dict(num_train_timesteps=cfg.dp_train_timesteps, beta_schedule=cfg.dp_beta_schedule,
+                        prediction_type="epsilon",
+                        # min-max actions live in [-1, 1]; mean-std ones have no fixed bound
+                        clip_sample=cfg.normalizer == "minmax")
+        self.noise_scheduler = DDPMScheduler(**schedule)
+        self.sampling_scheduler = DDIMScheduler(**schedule)
+
+    def predict_noise(self, a_k: torch.Tensor, k: torch.Tensor, feature: torch.Tensor) -> torch.Tensor:
+        temb = self.time_embed(self.time_proj(k.expand(a_k.shape[0])).to(a_k.dtype))
+        return self.denoiser(torch.cat([a_k, feature, temb], dim=1))
+
+    def loss(self, feature: torch.Tensor, target: torch.Tensor, generator=None) -> torch.Tensor:
+        b, device = target.shape[0], target.device
+        noise = torch.randn(target.shape, generator=generator, device=device)
+        k = torch.randint(0, self.noise_scheduler.config.num_train_timesteps, (b,), generator=generator,
+                          device=device)
+        a_k = self.noise_scheduler.add_noise(target, noise, k)
+        return F.mse_loss(self.predict_noise(a_k, k, feature), noise)
+
+    def predict(self, feature: torch.Tensor, generator=None) -> torch.Tensor:
+        scheduler = self.sampling_scheduler
+        scheduler.set_timesteps(self.inference_steps)
+        a = torch.randn((feature.shape[0], self.out_dim), generator=generator, device=feature.device)
+        for k in scheduler.timesteps:
+            eps = self.predict_noise(a, k.to(feature.device), feature)
+            a = scheduler.step(eps, k, a, generator=generator).prev_sample
+        return a
+
+
+class LowLevelPolicy(nn.Module):
+    """p_psi(a | x_{i,t}, g_i). Fit the normaliser on training actions (`normalizer.fit`) before
+    training; it is saved and loaded with the weights."""
+
+    def __init__(self, cfg: LowLevelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = VisualEncoder(cfg)
+        self.fusion = CrossAttentionFusion(cfg)
+        self.normalizer = ActionNormalizer(cfg.action_dim, cfg.angle_dims, cfg.normalizer)
+        head = GCBCHead if cfg.head == "gcbc" else DiffusionHead
+        self.head = head(cfg, self.normalizer.normalized_dim)
+
+    def features(self, obs_rgb: torch.Tensor, goal_rgb: torch.Tensor, end_effector: torch.Tensor) -> torch.Tensor:
+        """The fused feature (B, dim) of observation, subgoal and end effector."""
+        if obs_rgb.shape != goal_rgb.shape:
+            raise ValueError(f"obs_rgb {tuple(obs_rgb.shape)} and goal_rgb {tuple(goal_rgb.shape)} differ in shape")
+        tokens = self.encoder(torch.cat([obs_rgb, goal_rgb]))
+        obs_tokens, goal_tokens = tokens.chunk(2)
+        return self.fusion(obs_tokens, goal_tokens, end_effector.to(tokens.device))
+
+    def forward(self, obs_rgb: torch.Tensor, goal_rgb: torch.Tensor, end_effector: torch.Tensor,
+                action: torch.Tensor, generator: torch.Generator | None = None):
+        """L_psi on a batch of (x_{i,t}, g_i, end effector, expert action a_{i,t}): the head's loss
+        in normalised action space. Returns (loss, info)."""
+        target = self.normalizer.normalize(action)
+        loss = self.head.loss(self.features(obs_rgb, goal_rgb, end_effector), target, generator=generator)
+        return loss, {"loss": loss.item()}
+
+    @torch.no_grad()
+    def act(self, obs_rgb: torch.Tensor, goal_rgb: torch.Tensor, end_effector: torch.Tensor,
+            generator: torch.Generator | None = None) -> torch.Tensor:
+        """The primitive action (B, action_dim) in world units (positions clamped to the data
+        range, yaw in (-pi, pi]). `generator` seeds the `dp` head's sampling."""
+        z = self.head.predict(self.features(obs_rgb, goal_rgb, end_effector), generator=generator)
+        return self.normalizer.denormalize(z)
+
+    def save_pretrained(self, path: str | Path) -> Path:
+        return save_checkpoint(self, path)
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, device: str | torch.device = "cpu") -> "LowLevelPolicy":
+        return load_checkpoint(cls, LowLevelConfig, path, device)
+
+
+__all__ = ["HEADS", "LowLevelConfig", "VisualEncoder", "CrossAttentionFusion", "GCBCHead", "DiffusionHead",
+           "LowLevelPolicy"]

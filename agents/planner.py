@@ -1,0 +1,421 @@
+"""Visual planner E_phi of CoTDiffusion (reference: Algorithm 1, "Training Fine-grained Diffusion
+Model"; §E.1): a classifier-free-guidance diffusion model in pixel space, trained from scratch,
+that draws the next subgoal image x_i from the current one x_{i-1}.
+
+    L_phi = || x_i - E_phi(x_{i-1}, z_align^i, P) ||   (forward generation)
+          + || x_{i-1} - E_phi(x_i, z_align^i, P) ||   (backward generation)
+
+Each term is the denoising loss of a conditional DDPM, on the noise epsilon by default
+(`prediction_type`; "v_prediction" is offered because at CPU scale it learns far faster: a
+one-pair overfit samples the right image after ~120 steps where epsilon needs ~800):
+
+- the conditioning image enters by channel concatenation: the UNet input is [x_t, x_cond];
+- the two views are stacked as channels (V views x 3 colours): one UNet pass draws both views,
+  convolutions see both at every pixel (so the views are drawn consistently), and attention
+  stays at the resolution of one view (tiling them side by side would double its tokens);
+- P (prompt tokens) and z_align reach every cross-attention layer as `encoder_hidden_states`
+  = concat(prompt tokens, z_align), with a key padding mask (`planner_condition` builds it);
+- the direction (0 forward, 1 backward) is a learned class embedding added to the time
+  embedding (`num_class_embeds=2`); it is part of the task, so CFG never drops it;
+- with probability `p_uncond` the cross-attention condition is replaced by a learned null token
+  (classifier-free guidance, Ho & Salimans 2022); the image condition is never dropped.
+
+Sampling lives in `agents.samplers`. Images go in and come out as uint8 (B, V, 3, H, W).
+
+This module also holds the small config machinery (`Config`, `OptimConfig`, `PRESETS`) and the
+checkpoint and optimiser helpers that `agents.low_level` shares; they move to `agents.config`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from diffusers import DDPMScheduler, UNet2DConditionModel
+from diffusers.optimization import get_scheduler
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+# ----------------------------------------------------------------------------------- configs
+
+
+class Config:
+    """Base of the typed configs: `to_dict` / `from_dict` round-trip through JSON, and
+    `from_dict` refuses keys the dataclass does not have."""
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict):
+        if not isinstance(data, dict):
+            raise ValueError(f"{cls.__name__}: expected a dict, got {type(data).__name__}")
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(fields))
+        if unknown:
+            raise ValueError(f"{cls.__name__}: unknown keys {unknown}; known: {sorted(fields)}")
+        hints = typing.get_type_hints(cls)
+        kwargs = {}
+        for key, value in data.items():
+            hint = hints[key]
+            if isinstance(hint, type) and issubclass(hint, Config) and isinstance(value, dict):
+                # A partial nested dict (optim=dict(lr=...)) overrides this field's own default.
+                default = fields[key].default_factory()
+                value = hint.from_dict({**default.to_dict(), **value})
+            elif typing.get_origin(hint) is tuple and isinstance(value, list):
+                value = tuple(value)  # JSON has no tuples
+            kwargs[key] = value
+        return cls(**kwargs)
+
+
+def _require(ok: bool, cls: str, name: str, message: str) -> None:
+    if not ok:
+        raise ValueError(f"{cls}.{name}: {message}")
+
+
+def _positive_int(cfg, name: str) -> None:
+    value = getattr(cfg, name)
+    _require(isinstance(value, int) and not isinstance(value, bool) and value > 0,
+             type(cfg).__name__, name, f"must be a positive int, got {value!r}")
+
+
+@dataclass
+class OptimConfig(Config):
+    """AdamW with a linear warm-up (§E.1: lr 1e-4, 1k warm-up steps, weight decay 0.01,
+    EMA 0.999, batch 32, 50k steps for the planner; lr 1e-4, 500 warm-up steps, batch 64 for the
+    low-level model). `lr_schedule` is a `diffusers.optimization.get_scheduler` name."""
+
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    betas: tuple[float, float] = (0.9, 0.999)
+    warmup_steps: int = 1000
+    lr_schedule: str = "constant_with_warmup"
+    total_steps: int = 50_000
+    batch_size: int = 32
+    ema_decay: float = 0.999
+
+    def __post_init__(self):
+        name = type(self).__name__
+        _require(isinstance(self.lr, (int, float)) and self.lr > 0, name, "lr", f"must be > 0, got {self.lr!r}")
+        _require(isinstance(self.weight_decay, (int, float)) and self.weight_decay >= 0, name, "weight_decay",
+                 f"must be >= 0, got {self.weight_decay!r}")
+        _require(len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas), name, "betas",
+                 f"must be two floats in [0, 1), got {self.betas!r}")
+        _require(isinstance(self.warmup_steps, int) and self.warmup_steps >= 0, name, "warmup_steps",
+                 f"must be an int >= 0, got {self.warmup_steps!r}")
+        _require(self.lr_schedule in ("constant", "constant_with_warmup", "linear", "cosine"), name,
+                 "lr_schedule", f"must be constant, constant_with_warmup, linear or cosine, got {self.lr_schedule!r}")
+        _positive_int(self, "total_steps")
+        _positive_int(self, "batch_size")
+        _require(0 <= self.ema_decay < 1, name, "ema_decay", f"must be in [0, 1), got {self.ema_decay!r}")
+
+
+PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
+
+
+@dataclass
+class PlannerConfig(Config):
+    """The visual planner; the defaults are the `paper` preset. `embed_dim` is D of the prompt
+    tokens and z_align (from the prompt encoder / semantic alignment module); `attention_levels[k]`
+    says whether UNet level k (at image_size / 2**k px) has cross-attention blocks; the mid block,
+    at the lowest resolution, always has one. `attention_heads` is the number of heads. §E.1 does
+    not give the UNet's widths; the defaults are a common 128 px pixel-space choice.
+    `prediction_type` is what the UNet predicts: "epsilon" (the noise), "v_prediction" or "sample"."""
+
+    num_views: int = 2
+    image_size: int = 128
+    embed_dim: int = 768
+    block_out_channels: tuple[int, ...] = (128, 256, 256, 512)
+    attention_levels: tuple[bool, ...] = (False, False, True, True)
+    layers_per_block: int = 2
+    cross_attention_dim: int = 768
+    attention_heads: int = 8
+    norm_num_groups: int = 32
+    num_train_timesteps: int = 1000
+    beta_schedule: str = "squaredcos_cap_v2"
+    prediction_type: str = "epsilon"
+    p_uncond: float = 0.1
+    guidance_scale: float = 2.0
+    optim: OptimConfig = field(default_factory=OptimConfig)
+
+    def __post_init__(self):
+        name = type(self).__name__
+        for key in ("num_views", "image_size", "embed_dim", "layers_per_block", "cross_attention_dim",
+                    "attention_heads", "norm_num_groups", "num_train_timesteps"):
+            _positive_int(self, key)
+        _require(len(self.block_out_channels) >= 1
+                 and all(isinstance(c, int) and c > 0 for c in self.block_out_channels),
+                 name, "block_out_channels", f"must be positive ints, got {self.block_out_channels!r}")
+        _require(len(self.attention_levels) == len(self.block_out_channels), name, "attention_levels",
+                 f"needs one bool per entry of block_out_channels ({len(self.block_out_channels)}), "
+                 f"got {self.attention_levels!r}")
+        _require(all(c % self.norm_num_groups == 0 for c in self.block_out_channels), name, "norm_num_groups",
+                 f"{self.norm_num_groups} must divide every block_out_channels entry {self.block_out_channels}")
+        attention_channels = [c for c, a in zip(self.block_out_channels, self.attention_levels) if a]
+        attention_channels.append(self.block_out_channels[-1])
+        _require(all(c % self.attention_heads == 0 for c in attention_channels), name, "attention_heads",
+                 f"{self.attention_heads} must divide the channels of every attention level {attention_channels}")
+        downsamplings = len(self.block_out_channels) - 1
+        _require(self.image_size % 2 ** downsamplings == 0, name, "image_size",
+                 f"{self.image_size} must be divisible by 2**(levels - 1) = {2 ** downsamplings}")
+        _require(self.beta_schedule in ("linear", "scaled_linear", "squaredcos_cap_v2"), name, "beta_schedule",
+                 f"must be linear, scaled_linear or squaredcos_cap_v2, got {self.beta_schedule!r}")
+        _require(self.prediction_type in PREDICTION_TYPES, name, "prediction_type",
+                 f"must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
+        _require(0 <= self.p_uncond < 1, name, "p_uncond", f"must be in [0, 1), got {self.p_uncond!r}")
+        _require(self.guidance_scale >= 1, name, "guidance_scale", f"must be >= 1, got {self.guidance_scale!r}")
+        _require(isinstance(self.optim, OptimConfig), name, "optim", "must be an OptimConfig")
+
+    @property
+    def attention_resolutions(self) -> list[int]:
+        """Side lengths (px) of the feature maps that have attention, the mid block's included."""
+        levels = [k for k, a in enumerate(self.attention_levels) if a] + [len(self.block_out_channels) - 1]
+        return sorted({self.image_size // 2 ** k for k in levels}, reverse=True)
+
+    @classmethod
+    def from_preset(cls, preset: str, **overrides) -> "PlannerConfig":
+        """The preset's config with `overrides` (nested dicts merge: optim=dict(lr=...))."""
+        return cls.from_dict(_merge(_preset(preset)["planner"], overrides))
+
+
+def _preset(preset: str) -> dict:
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
+    return PRESETS[preset]
+
+
+def _merge(base: dict, overrides: dict) -> dict:
+    """`base` updated by `overrides`, nested dicts (`optim`) merged key by key."""
+    merged = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            value = _merge(merged[key], value)
+        merged[key] = value
+    return merged
+
+
+#: Presets of the planner and the low-level model (`agents.low_level.LowLevelConfig`): the fields
+#: that differ from the dataclass defaults, which are the paper's. `embed_dim` is the prompt
+#: encoder's and alignment module's (`agents.config`: 32, 128, 768). CPU presets keep attention
+#: at <= 16x16 feature maps (DESIGN §2).
+PRESETS: dict[str, dict[str, dict]] = {
+    "cpu-tiny": {
+        "planner": dict(
+            image_size=32, embed_dim=32, block_out_channels=(16, 32), attention_levels=(False, True),
+            layers_per_block=1, cross_attention_dim=32, attention_heads=2, norm_num_groups=8,
+            optim=dict(lr=1e-3, warmup_steps=10, total_steps=200, batch_size=8),
+        ),
+        "low_level": dict(
+            image_size=32, patch_size=8, dim=32, encoder_layers=1, heads=2, fusion_blocks=1,
+            mlp_layers=3, mlp_hidden=64, dp_hidden=64, dp_layers=3, dp_train_timesteps=50,
+            dp_inference_steps=8,
+            optim=dict(lr=1e-3, warmup_steps=5, total_steps=200, batch_size=8),
+        ),
+    },
+    "cpu-small": {
+        "planner": dict(
+            image_size=64, embed_dim=128, block_out_channels=(32, 64, 128), attention_levels=(False, False, True),
+            layers_per_block=1, cross_attention_dim=128, attention_heads=4, norm_num_groups=16,
+            optim=dict(lr=2e-4, warmup_steps=200, total_steps=20_000, batch_size=16),
+        ),
+        "low_level": dict(
+            image_size=64, patch_size=8, dim=128, encoder_layers=2, heads=4, fusion_blocks=2,
+            mlp_hidden=256, dp_hidden=256, dp_layers=4,
+            optim=dict(lr=3e-4, warmup_steps=200, total_steps=50_000, batch_size=32),
+        ),
+    },
+    "paper": {"planner": {}, "low_level": {}},
+}
+
+
+# ------------------------------------------------------------------------------ shared helpers
+
+
+def make_optimizer(model: nn.Module, cfg: OptimConfig) -> torch.optim.AdamW:
+    """AdamW; weight decay on matrices and kernels only, not on biases, norms or 1-d embeddings."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    decay = [p for p in params if p.ndim >= 2]
+    no_decay = [p for p in params if p.ndim < 2]
+    groups = [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    return torch.optim.AdamW(groups, lr=cfg.lr, betas=tuple(cfg.betas))
+
+
+def make_lr_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimConfig) -> torch.optim.lr_scheduler.LambdaLR:
+    """The learning-rate schedule (linear warm-up, then `cfg.lr_schedule`); step it once per step."""
+    return get_scheduler(cfg.lr_schedule, optimizer, num_warmup_steps=cfg.warmup_steps,
+                         num_training_steps=cfg.total_steps)
+
+
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+
+
+def save_checkpoint(model: nn.Module, path: str | Path) -> Path:
+    """Write `model.cfg` as config.json and the state dict as model.safetensors into `path`."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    (path / CONFIG_NAME).write_text(json.dumps(model.cfg.to_dict(), indent=2))
+    save_file({k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}, str(path / WEIGHTS_NAME))
+    return path
+
+
+def load_checkpoint(model_cls, config_cls, path: str | Path, device: str | torch.device = "cpu"):
+    """Rebuild `model_cls(config_cls.from_dict(config.json))` and load its weights strictly."""
+    path = Path(path)
+    cfg = config_cls.from_dict(json.loads((path / CONFIG_NAME).read_text()))
+    model = model_cls(cfg)
+    model.load_state_dict(load_file(str(path / WEIGHTS_NAME), device=str(device)))
+    return model.to(device)
+
+
+def images_to_model(images: torch.Tensor) -> torch.Tensor:
+    """uint8 (B, V, 3, H, W) -> float (B, V*3, H, W) in [-1, 1], the views stacked as channels."""
+    if images.dtype != torch.uint8 or images.ndim != 5 or images.shape[2] != 3:
+        raise ValueError(f"expected uint8 images (B, V, 3, H, W), got {images.dtype} {tuple(images.shape)}")
+    b, v, c, h, w = images.shape
+    return images.reshape(b, v * c, h, w).float() / 127.5 - 1.0
+
+
+def model_to_images(x: torch.Tensor, views: int) -> torch.Tensor:
+    """float (B, V*3, H, W) in [-1, 1] -> uint8 (B, V, 3, H, W)."""
+    b, _, h, w = x.shape
+    return ((x.clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8).reshape(b, views, 3, h, w)
+
+
+# ------------------------------------------------------------------------------------ planner
+
+
+def planner_condition(prompt_tokens: torch.Tensor, prompt_mask: torch.Tensor, z_align: torch.Tensor):
+    """The cross-attention condition: concat(prompt tokens (B, L, D), z_align (B, D) or (B, 1, D))
+    -> tokens (B, L+1, D) and key mask (B, L+1) bool (True = attend)."""
+    if z_align.ndim == 2:
+        z_align = z_align[:, None]
+    tokens = torch.cat([prompt_tokens, z_align.to(prompt_tokens.dtype)], dim=1)
+    mask = torch.cat([prompt_mask.bool(), torch.ones(z_align.shape[:2], dtype=torch.bool, device=z_align.device)], 1)
+    return tokens, mask
+
+
+def forward_backward_batch(x_prev, x_cur, cond_tokens, cond_mask) -> dict:
+    """Keyword arguments of `VisualPlanner.forward` for both generation directions of a batch of
+    pairs (x_{i-1}, x_i): forward x_{i-1} -> x_i (direction 0) and backward x_i -> x_{i-1}
+    (direction 1), both conditioned on the same z_align^i and P."""
+    b = x_prev.shape[0]
+    direction = torch.cat([torch.zeros(b, dtype=torch.long), torch.ones(b, dtype=torch.long)]).to(x_prev.device)
+    return dict(x_cond=torch.cat([x_prev, x_cur]), x_target=torch.cat([x_cur, x_prev]),
+                cond_tokens=torch.cat([cond_tokens, cond_tokens]), cond_mask=torch.cat([cond_mask, cond_mask]),
+                direction=direction)
+
+
+class VisualPlanner(nn.Module):
+    """E_phi(x_cond, z_align, P): predicts the noise of the noised target image (or v or x_0, as
+    `cfg.prediction_type` says); see the module doc."""
+
+    FORWARD, BACKWARD = 0, 1
+
+    def __init__(self, cfg: PlannerConfig):
+        super().__init__()
+        self.cfg = cfg
+        channels = 3 * cfg.num_views
+        self.unet = UNet2DConditionModel(
+            sample_size=cfg.image_size,
+            in_channels=2 * channels,
+            out_channels=channels,
+            down_block_types=tuple("CrossAttnDownBlock2D" if a else "DownBlock2D" for a in cfg.attention_levels),
+            up_block_types=tuple("CrossAttnUpBlock2D" if a else "UpBlock2D" for a in reversed(cfg.attention_levels)),
+            mid_block_type="UNetMidBlock2DCrossAttn",
+            block_out_channels=tuple(cfg.block_out_channels),
+            layers_per_block=cfg.layers_per_block,
+            cross_attention_dim=cfg.cross_attention_dim,
+            # diffusers reads `attention_head_dim` as the number of heads (its `num_attention_heads`
+            # argument is refused for this model); see UNet2DConditionModel.__init__.
+            attention_head_dim=cfg.attention_heads,
+            norm_num_groups=cfg.norm_num_groups,
+            num_class_embeds=2,
+        )
+        self.cond_proj = nn.Linear(cfg.embed_dim, cfg.cross_attention_dim)
+        self.null_token = nn.Parameter(torch.randn(cfg.cross_attention_dim) * 0.02)
+        self.noise_scheduler = DDPMScheduler(num_train_timesteps=cfg.num_train_timesteps,
+                                             beta_schedule=cfg.beta_schedule,
+                                             prediction_type=cfg.prediction_type)
+
+    def encode_condition(self, cond_tokens: torch.Tensor, cond_mask: torch.Tensor,
+                         drop: torch.Tensor | None = None):
+        """Project the condition to the cross-attention width. Rows where `drop` is True become
+        the unconditional condition: the learned null token, the other positions masked out."""
+        if cond_tokens.ndim != 3 or cond_tokens.shape[-1] != self.cfg.embed_dim:
+            raise ValueError(f"cond_tokens must be (B, L, {self.cfg.embed_dim}), got {tuple(cond_tokens.shape)}")
+        if cond_mask.shape != cond_tokens.shape[:2] or cond_mask.dtype != torch.bool:
+            raise ValueError(f"cond_mask must be bool {tuple(cond_tokens.shape[:2])}, got {cond_mask.dtype} "
+                             f"{tuple(cond_mask.shape)}")
+        if not bool(cond_mask.any(dim=1).all()):
+            raise ValueError("cond_mask leaves a sample with no token to attend to")
+        hidden = self.cond_proj(cond_tokens)
+        if drop is None:
+            return hidden, cond_mask
+        null_mask = torch.zeros_like(cond_mask)
+        null_mask[:, 0] = True
+        hidden = torch.where(drop[:, None, None], self.null_token.to(hidden.dtype).expand_as(hidden), hidden)
+        return hidden, torch.where(drop[:, None], null_mask, cond_mask)
+
+    def predict(self, x_t: torch.Tensor, t: torch.Tensor, x_cond: torch.Tensor, hidden: torch.Tensor,
+                mask: torch.Tensor, direction: torch.Tensor) -> torch.Tensor:
+        """The UNet's output (epsilon by default) for x_t at step t given x_cond, the encoded
+        condition (`encode_condition`) and the direction; images as `images_to_model` gives them."""
+        return self.unet(torch.cat([x_t, x_cond], dim=1), t, encoder_hidden_states=hidden,
+                         encoder_attention_mask=mask, class_labels=direction).sample
+
+    def forward(self, x_cond: torch.Tensor, x_target: torch.Tensor, cond_tokens: torch.Tensor,
+                cond_mask: torch.Tensor, direction: torch.Tensor, generator: torch.Generator | None = None):
+        """L_phi on a batch: the denoising MSE (on epsilon by default), averaged within each direction
+        present and summed over directions (the reference's forward + backward generation terms). The condition is dropped
+        with probability `p_uncond` in training mode only. Returns (loss, info)."""
+        x0 = images_to_model(x_target)
+        xc = images_to_model(x_cond)
+        if xc.shape != x0.shape or x0.shape[1] != 3 * self.cfg.num_views or x0.shape[-1] != self.cfg.image_size:
+            raise ValueError(f"x_cond and x_target must both be (B, {self.cfg.num_views}, 3, {self.cfg.image_size}, "
+                             f"{self.cfg.image_size}), got {tuple(x_cond.shape)} and {tuple(x_target.shape)}")
+        direction = direction.long()
+        if direction.shape != (x0.shape[0],) or not bool(((direction == 0) | (direction == 1)).all()):
+            raise ValueError(f"direction must be (B,) of 0 (forward) / 1 (backward), got {direction}")
+        b, device = x0.shape[0], x0.device
+        noise = torch.randn(x0.shape, generator=generator, device=device)
+        t = torch.randint(0, self.cfg.num_train_timesteps, (b,), generator=generator, device=device)
+        p_drop = self.cfg.p_uncond if self.training else 0.0
+        drop = torch.rand(b, generator=generator, device=device) < p_drop
+        x_t = self.noise_scheduler.add_noise(x0, noise, t)
+        hidden, mask = self.encode_condition(cond_tokens, cond_mask, drop)
+        prediction = self.predict(x_t, t, xc, hidden, mask, direction)
+        if self.cfg.prediction_type == "epsilon":
+            target = noise
+        elif self.cfg.prediction_type == "v_prediction":
+            target = self.noise_scheduler.get_velocity(x0, noise, t)
+        else:
+            target = x0
+        per_sample = F.mse_loss(prediction, target, reduction="none").mean(dim=(1, 2, 3))
+        loss = x0.new_zeros(())
+        info = {"p_dropped": drop.float().mean().item()}
+        for d, name in ((self.FORWARD, "loss_forward"), (self.BACKWARD, "loss_backward")):
+            rows = direction == d
+            if rows.any():
+                term = per_sample[rows].mean()
+                loss = loss + term
+                info[name] = term.item()
+        info["loss"] = loss.item()
+        return loss, info
+
+    def save_pretrained(self, path: str | Path) -> Path:
+        return save_checkpoint(self, path)
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, device: str | torch.device = "cpu") -> "VisualPlanner":
+        return load_checkpoint(cls, PlannerConfig, path, device)
+
+
+__all__ = ["Config", "OptimConfig", "PlannerConfig", "PRESETS", "VisualPlanner", "planner_condition",
+           "forward_backward_batch", "make_optimizer", "make_lr_scheduler", "save_checkpoint", "load_checkpoint",
+           "images_to_model", "model_to_images"]
