@@ -1,39 +1,62 @@
-"""Typed configs of CoTDiffusion's model parts, validated when made, with JSON round-trip.
+"""Typed configs of CoTDiffusion, validated when made, with JSON round-trip and presets.
 
-One dataclass per part (`PART_CONFIGS` maps the part's name to it); each checks its fields in
-`__post_init__` and raises a ValueError that names the field. `to_dict` / `from_dict` (unknown
-keys are refused by name) and `to_json` / `from_json` / `save` / `load` round-trip them.
+One dataclass per model part, all on `ConfigBase` (field type checks, `validate()` in
+`__post_init__` raising a ValueError that names the field, `to_dict` / `from_dict` refusing
+unknown keys by name, nested configs such as `optim` given as full configs or partial dicts):
+
+- the alignment-stage parts (`PART_CONFIGS`): `object_encoder`, `prompt_encoder`, `observation`,
+  `alignment` (with the stage's `optim`), `mask_decoder`, `progress_head`;
+- `planner` (`PlannerConfig`, with its `optim`), `low_level` (`LowLevelConfig`, with its `optim`);
+- `data` (`DataConfig`: views, image size) and `inference` (`InferenceConfig`: sampler, steps,
+  stop threshold of the closed loop);
+- `CoTDiffusionConfig`: all of them in one object, checked for agreement between the parts
+  (embedding widths, image sizes, view counts, end effectors; the error names every field
+  that disagrees). It is what `agents.policy.CoTDiffusionPolicy` takes and saves as JSON beside
+  its weights.
 
 Presets (`PRESETS[preset][part]` = the fields that differ from the dataclass defaults, which
 are the paper's values):
 
-- `cpu-tiny`: tests (dims 32, 1 layer, 16 px crops, 32 px masks);
-- `cpu-small`: CPU training runs (dims 128, 2 layers, 32 px crops, 64 px masks);
+- `cpu-tiny`: tests (dims 32, 1 layer, 16 px crops, 32 px images);
+- `cpu-small`: CPU training runs (dims 128, 2 layers, 32 px crops, 64 px images);
 - `paper`: the reference's §E / Table 4 (t5-base dims 768, ViT 4 layers x 24 heads, fusion
-  3 self-attention blocks x 8 heads, cross-attention 3 blocks x 8 heads).
+  3 self-attention blocks x 8 heads, cross-attention 3 blocks x 8 heads, DDIM 50, CFG 2.0,
+  EMA 0.999, 128 px).
 
-    cfgs = preset_configs("cpu-tiny")                      # {part: config}
+Both CPU presets train the planner with `prediction_type="v_prediction"`: at CPU scale the
+paper's epsilon objective learns far too slowly (a one-pair overfit samples the right image
+after ~120 steps with v, ~800 with epsilon; see `agents.planner`). `paper` keeps epsilon.
+
+    cfg = CoTDiffusionConfig.from_preset("cpu-tiny", **{"planner.guidance_scale": 3.0},
+                                         low_level={"head": "dp"})
+    cfg = CoTDiffusionConfig.from_preset("cpu-small", **parse_overrides(["planner.optim.lr=3e-4"]))
+    cfgs = preset_configs("cpu-tiny")                      # {part: config} of the alignment parts
     enc = preset_config("cpu-small", "prompt_encoder", text_encoder_path="/models/t5-base")
 
-To add a part: subclass `ConfigBase` as a dataclass, add it to `PART_CONFIGS`, and its fields
-per preset to `PRESETS` (a part missing from a preset takes its defaults).
+To add a part: subclass `ConfigBase` as a dataclass, add it to `CONFIG_CLASSES` (and to
+`PART_CONFIGS` if the alignment model uses it), its fields per preset to `PRESETS` (a part
+missing from a preset takes its defaults) and a field to `CoTDiffusionConfig`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import types
 import typing
-from dataclasses import dataclass, fields, replace
+from dataclasses import MISSING, dataclass, field, fields, replace
 from typing import Any, ClassVar, Union
 
 
 # ------------------------------------------------------------------------------ base class
 class ConfigBase:
-    """Field type checks, JSON round-trip and small validation helpers for dataclass configs.
+    """Field type checks, nested configs, JSON round-trip and small validation helpers for
+    dataclass configs.
 
-    Supported field types: int, float, bool, str, `X | None`, `tuple[X, ...]`."""
+    Supported field types: int, float, bool, str, `X | None`, `tuple[X, ...]` and other
+    `ConfigBase` dataclasses (nested; a dict given for one is merged over the field's default,
+    so `optim={"lr": 1e-3}` changes only the learning rate)."""
 
     part: ClassVar[str] = ""
 
@@ -41,6 +64,15 @@ class ConfigBase:
         hints = typing.get_type_hints(type(self))
         for f in fields(self):
             value = getattr(self, f.name)
+            sub = _config_class(hints[f.name])
+            if sub is not None and isinstance(value, dict):
+                default = _field_default(f)
+                base = default.to_dict() if isinstance(default, ConfigBase) else {}
+                try:
+                    value = sub.from_dict(merge_dicts(base, value))
+                except ValueError as err:
+                    raise ValueError(f"{type(self).__name__}.{f.name}: {err}") from None
+                object.__setattr__(self, f.name, value)
             if isinstance(value, list):  # JSON gives lists for tuples
                 value = tuple(value)
                 object.__setattr__(self, f.name, value)
@@ -69,12 +101,22 @@ class ConfigBase:
         if getattr(self, name) % getattr(self, divisor):
             self._fail(name, f"({getattr(self, name)}) must be divisible by {divisor} ({getattr(self, divisor)})")
 
+    def _one_of(self, name: str, choices):
+        if getattr(self, name) not in choices:
+            self._fail(name, f"must be one of {tuple(choices)}, got {getattr(self, name)!r}")
+
     # ------------------------------------------------------------------ round-trip
     def to_dict(self) -> dict[str, Any]:
-        return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v for f in fields(self)}
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = v.to_dict() if isinstance(v, ConfigBase) else list(v) if isinstance(v, tuple) else v
+        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]):
+        if not isinstance(data, dict):
+            raise ValueError(f"{cls.__name__}: expected a dict, got {type(data).__name__}")
         names = [f.name for f in fields(cls)]
         unknown = sorted(set(data) - set(names))
         if unknown:
@@ -98,8 +140,36 @@ class ConfigBase:
             return cls.from_json(fh.read())
 
     def replace(self, **changes):
-        """A copy with some fields changed (validated again)."""
+        """A copy with some fields changed (validated again; a dict for a nested config merges
+        over its current value)."""
+        for key, value in list(changes.items()):
+            current = getattr(self, key, None)
+            if isinstance(current, ConfigBase) and isinstance(value, dict):
+                changes[key] = type(current).from_dict(merge_dicts(current.to_dict(), value))
         return replace(self, **changes)
+
+    @classmethod
+    def from_preset(cls, preset: str, **overrides):
+        """This part's config in a preset (`PRESETS[preset][cls.part]`) with `overrides`
+        (nested dicts merge: optim=dict(lr=...))."""
+        return cls.from_dict(merge_dicts(_preset(preset).get(cls.part, {}), overrides))
+
+
+def _config_class(tp):
+    """The ConfigBase subclass a field holds (also inside `X | None`), else None."""
+    if isinstance(tp, type) and issubclass(tp, ConfigBase):
+        return tp
+    if typing.get_origin(tp) in (Union, types.UnionType):
+        for t in typing.get_args(tp):
+            if isinstance(t, type) and issubclass(t, ConfigBase):
+                return t
+    return None
+
+
+def _field_default(f: dataclasses.Field):
+    if f.default_factory is not MISSING:
+        return f.default_factory()
+    return None if f.default is MISSING else f.default
 
 
 def _type_ok(value, tp) -> bool:
@@ -122,6 +192,53 @@ def _type_ok(value, tp) -> bool:
 
 def _type_name(tp) -> str:
     return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def merge_dicts(base: dict, overrides: dict) -> dict:
+    """`base` updated by `overrides`, nested dicts merged key by key (neither is changed)."""
+    merged = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            value = merge_dicts(merged[key], value)
+        merged[key] = value
+    return merged
+
+
+# ------------------------------------------------------------------------------ optimiser
+@dataclass
+class OptimConfig(ConfigBase):
+    """AdamW with a linear warm-up, one per training stage (§E.1: alignment lr 2e-4, batch 128,
+    10k steps; planner lr 1e-4, 1k warm-up steps, weight decay 0.01, EMA 0.999, batch 32, 50k
+    steps; §E.3: low-level lr 1e-4, 500 warm-up steps, batch 64, 5e5 steps). `lr_schedule` is a
+    `diffusers.optimization.get_scheduler` name; `max_grad_norm` clips the gradient norm (None:
+    no clipping; the reference does not say, 1.0 is diffusers' training scripts' value);
+    `ema_decay` is used by the planner's EMA only."""
+
+    lr: float = 1e-4
+    weight_decay: float = 0.01
+    betas: tuple[float, ...] = (0.9, 0.999)
+    warmup_steps: int = 1000
+    lr_schedule: str = "constant_with_warmup"
+    total_steps: int = 50_000
+    batch_size: int = 32
+    ema_decay: float = 0.999
+    max_grad_norm: float | None = 1.0
+
+    def validate(self):
+        self._positive("lr", "total_steps", "batch_size")
+        if self.weight_decay < 0:
+            self._fail("weight_decay", f"must be >= 0, got {self.weight_decay!r}")
+        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+            self._fail("betas", f"must be two floats in [0, 1), got {self.betas!r}")
+        if self.warmup_steps < 0:
+            self._fail("warmup_steps", f"must be an int >= 0, got {self.warmup_steps!r}")
+        self._one_of("lr_schedule", LR_SCHEDULES)
+        self._fraction("ema_decay")
+        if self.max_grad_norm is not None and self.max_grad_norm <= 0:
+            self._fail("max_grad_norm", f"must be > 0 or None, got {self.max_grad_norm!r}")
+
+
+LR_SCHEDULES = ("constant", "constant_with_warmup", "linear", "cosine")
 
 
 # ------------------------------------------------------------------------------ the parts
@@ -207,7 +324,8 @@ class AlignmentConfig(ConfigBase):
     Fusion modules (one shared by the initial and the current stream, one for progress) are
     `fusion_layers` causal self-attention blocks; the cross-attention modules (contrast, align)
     are `cross_layers` blocks of causal self-attention over the queries + cross-attention.
-    `max_tokens`: the length of the learned position embedding (obs tokens + prompt tokens)."""
+    `max_tokens`: the length of the learned position embedding (obs tokens + prompt tokens).
+    `optim`: the optimiser of the alignment pre-training stage."""
 
     part: ClassVar[str] = "alignment"
     embed_dim: int = 768
@@ -218,6 +336,10 @@ class AlignmentConfig(ConfigBase):
     mlp_ratio: float = 4.0
     dropout: float = 0.0
     max_tokens: int = 256
+    # The optimiser of the alignment pre-training stage (encoder + S + mask decoder + progress
+    # head; §E.1: AdamW lr 2e-4, batch 128, 10k steps; warm-up and weight decay not given: the
+    # planner's values are used).
+    optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=2e-4, total_steps=10_000, batch_size=128))
 
     def validate(self):
         self._positive("embed_dim", "fusion_layers", "fusion_heads", "cross_layers", "cross_heads", "mlp_ratio",
@@ -268,27 +390,200 @@ class ProgressHeadConfig(ConfigBase):
             self._fail("loss_weight", f"must be >= 0, got {self.loss_weight!r}")
 
 
+PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
+BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
+
+
+@dataclass
+class PlannerConfig(ConfigBase):
+    """The visual planner (`agents.planner`); the defaults are the `paper` preset. `embed_dim` is D
+    of the prompt tokens and z_align (from the prompt encoder / semantic alignment module);
+    `attention_levels[k]` says whether UNet level k (at image_size / 2**k px) has cross-attention
+    blocks; the mid block, at the lowest resolution, always has one. `attention_heads` is the
+    number of heads. §E.1 does not give the UNet's widths; the defaults are a common 128 px
+    pixel-space choice. `prediction_type` is what the UNet predicts: "epsilon" (the noise, the
+    paper), "v_prediction" (the CPU presets: it learns far faster at small scale) or "sample"."""
+
+    part: ClassVar[str] = "planner"
+    num_views: int = 2
+    image_size: int = 128
+    embed_dim: int = 768
+    block_out_channels: tuple[int, ...] = (128, 256, 256, 512)
+    attention_levels: tuple[bool, ...] = (False, False, True, True)
+    layers_per_block: int = 2
+    cross_attention_dim: int = 768
+    attention_heads: int = 8
+    norm_num_groups: int = 32
+    num_train_timesteps: int = 1000
+    beta_schedule: str = "squaredcos_cap_v2"
+    prediction_type: str = "epsilon"
+    p_uncond: float = 0.1
+    guidance_scale: float = 2.0
+    optim: OptimConfig = field(default_factory=OptimConfig)
+
+    def validate(self):
+        self._positive("num_views", "image_size", "embed_dim", "layers_per_block", "cross_attention_dim",
+                       "attention_heads", "norm_num_groups", "num_train_timesteps")
+        if not self.block_out_channels or not all(c > 0 for c in self.block_out_channels):
+            self._fail("block_out_channels", f"must be positive ints, got {self.block_out_channels!r}")
+        if len(self.attention_levels) != len(self.block_out_channels):
+            self._fail("attention_levels", f"needs one bool per entry of block_out_channels "
+                                           f"({len(self.block_out_channels)}), got {self.attention_levels!r}")
+        if any(c % self.norm_num_groups for c in self.block_out_channels):
+            self._fail("norm_num_groups", f"{self.norm_num_groups} must divide every block_out_channels entry "
+                                          f"{self.block_out_channels}")
+        attention_channels = [c for c, a in zip(self.block_out_channels, self.attention_levels) if a]
+        attention_channels.append(self.block_out_channels[-1])
+        if any(c % self.attention_heads for c in attention_channels):
+            self._fail("attention_heads", f"{self.attention_heads} must divide the channels of every attention "
+                                          f"level {attention_channels}")
+        downsamplings = len(self.block_out_channels) - 1
+        if self.image_size % 2 ** downsamplings:
+            self._fail("image_size", f"{self.image_size} must be divisible by 2**(levels - 1) = {2 ** downsamplings}")
+        self._one_of("beta_schedule", BETA_SCHEDULES)
+        self._one_of("prediction_type", PREDICTION_TYPES)
+        self._fraction("p_uncond")
+        if self.guidance_scale < 1:
+            self._fail("guidance_scale", f"must be >= 1, got {self.guidance_scale!r}")
+
+    @property
+    def attention_resolutions(self) -> list[int]:
+        """Side lengths (px) of the feature maps that have attention, the mid block's included."""
+        levels = [k for k, a in enumerate(self.attention_levels) if a] + [len(self.block_out_channels) - 1]
+        return sorted({self.image_size // 2 ** k for k in levels}, reverse=True)
+
+
+HEADS = ("gcbc", "dp")
+NORMALIZER_MODES = ("minmax", "meanstd")
+
+
+@dataclass
+class LowLevelConfig(ConfigBase):
+    """The low-level model (`agents.low_level`); the defaults are the `paper` preset (§E.3:
+    width 768 as the ViT, 4 ViT layers, 3 cross-attention blocks x 8 heads, a 5-layer MLP).
+    `heads` serves both the encoder and the fusion blocks (the paper's ViT has 24); `mlp_layers`
+    counts the Linear layers of the gcbc head; `dp_*` configure the diffusion-policy head
+    (diffusion_policy's 100 DDPM steps for training, 10 DDIM steps for sampling)."""
+
+    part: ClassVar[str] = "low_level"
+    head: str = "gcbc"
+    num_views: int = 2
+    image_size: int = 128
+    patch_size: int = 16
+    dim: int = 768
+    heads: int = 8
+    encoder_layers: int = 4
+    fusion_blocks: int = 3
+    mlp_layers: int = 5
+    mlp_hidden: int = 1024
+    dropout: float = 0.0
+    action_dim: int = 6
+    angle_dims: tuple[int, ...] = (2, 5)
+    normalizer: str = "minmax"
+    num_end_effectors: int = 2
+    dp_hidden: int = 1024
+    dp_layers: int = 5
+    dp_train_timesteps: int = 100
+    dp_inference_steps: int = 10
+    dp_beta_schedule: str = "squaredcos_cap_v2"
+    optim: OptimConfig = field(default_factory=lambda: OptimConfig(warmup_steps=500, total_steps=500_000,
+                                                                     batch_size=64))
+
+    def validate(self):
+        self._one_of("head", HEADS)
+        self._positive("num_views", "image_size", "patch_size", "dim", "heads", "encoder_layers", "fusion_blocks",
+                       "mlp_layers", "mlp_hidden", "action_dim", "num_end_effectors", "dp_hidden", "dp_layers",
+                       "dp_train_timesteps", "dp_inference_steps")
+        if self.image_size % self.patch_size:
+            self._fail("patch_size", f"{self.patch_size} must divide image_size {self.image_size}")
+        if self.dim % self.heads:
+            self._fail("heads", f"{self.heads} must divide dim {self.dim}")
+        self._fraction("dropout")
+        if not all(0 <= d < self.action_dim for d in self.angle_dims) or len(set(self.angle_dims)) != len(
+                self.angle_dims):
+            self._fail("angle_dims", f"must be distinct dims of 0..{self.action_dim - 1}, got {self.angle_dims!r}")
+        self._one_of("normalizer", NORMALIZER_MODES)
+        if self.dp_inference_steps > self.dp_train_timesteps:
+            self._fail("dp_inference_steps", f"{self.dp_inference_steps} must be <= dp_train_timesteps "
+                                             f"{self.dp_train_timesteps}")
+        self._one_of("dp_beta_schedule", BETA_SCHEDULES)
+
+
+@dataclass
+class DataConfig(ConfigBase):
+    """What the model expects of the data (`cotd_maniskill.dataset.KeyframeDataset`): the cameras
+    in order (front then top, as the reference's §C.3) and the image side in pixels; every
+    part's `num_views` / `image_size` must agree with them. `residual_threshold` is the rgb change
+    that counts as a residual in the mask decoder's targets."""
+
+    part: ClassVar[str] = "data"
+    views: tuple[str, ...] = ("front", "top")
+    image_size: int = 128
+    residual_threshold: int = 8
+
+    def validate(self):
+        self._positive("image_size")
+        if not self.views or len(set(self.views)) != len(self.views):
+            self._fail("views", f"must be distinct camera names, got {self.views!r}")
+        if self.residual_threshold < 0:
+            self._fail("residual_threshold", f"must be >= 0, got {self.residual_threshold!r}")
+
+
+SAMPLERS = ("ddim", "dpm++")
+
+
+@dataclass
+class InferenceConfig(ConfigBase):
+    """The closed loop of `CoTDiffusionPolicy.act`: the planner's sampler (§E.1: DDIM, 50 steps;
+    DPM-Solver++ as the faster option) run on the EMA weights (`use_ema`), the guidance scale
+    being `planner.guidance_scale`; the loop stops when the progress head's done probability
+    reaches `done_threshold`, or after `max_subgoals` subgoals (None: no limit). `seed` seeds the
+    sampling noise at every `reset`."""
+
+    part: ClassVar[str] = "inference"
+    sampler: str = "ddim"
+    sampling_steps: int = 50
+    use_ema: bool = True
+    done_threshold: float = 0.5
+    max_subgoals: int | None = None
+    seed: int = 0
+
+    def validate(self):
+        self._one_of("sampler", SAMPLERS)
+        self._positive("sampling_steps")
+        if not 0.0 < self.done_threshold <= 1.0:
+            self._fail("done_threshold", f"must be in (0, 1], got {self.done_threshold!r}")
+        if self.max_subgoals is not None and self.max_subgoals <= 0:
+            self._fail("max_subgoals", f"must be > 0 or None, got {self.max_subgoals!r}")
+
+
+#: The parts of the alignment model (`agents.alignment.AlignmentModel`).
 PART_CONFIGS: dict[str, type[ConfigBase]] = {
     cls.part: cls
     for cls in (ObjectEncoderConfig, PromptEncoderConfig, ObservationConfig, AlignmentConfig, MaskDecoderConfig,
                 ProgressHeadConfig)
 }
+#: Every part of `CoTDiffusionConfig`.
+CONFIG_CLASSES: dict[str, type[ConfigBase]] = {
+    **PART_CONFIGS, **{cls.part: cls for cls in (PlannerConfig, LowLevelConfig, DataConfig, InferenceConfig)}}
 
 
 # ------------------------------------------------------------------------------ presets
 def _dims(d: int) -> dict[str, dict[str, Any]]:
-    """`embed_dim` of every part: it must agree across the parts of one model."""
-    return {part: {"embed_dim": d} for part in PART_CONFIGS}
+    """`embed_dim` of every part that has one: it must agree across the parts of one model."""
+    return {part: {"embed_dim": d} for part in (*PART_CONFIGS, "planner")}
 
 
 def _merge(*layers: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     for layer in layers:
         for part, values in layer.items():
-            out.setdefault(part, {}).update(values)
+            out[part] = merge_dicts(out.get(part, {}), values)
     return out
 
 
+# CPU presets keep attention at <= 16x16 feature maps (DESIGN §2) and use v-prediction (see the
+# module docstring).
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "cpu-tiny": _merge(_dims(32), {
         "object_encoder": {"crop_size": 16, "patch_size": 8, "vit_width": 32, "vit_layers": 1, "vit_heads": 2,
@@ -297,9 +592,24 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
                            "adapter_hidden": 32, "max_vocab_size": 400},
         "observation": {"hidden": 32},
         "alignment": {"fusion_layers": 1, "fusion_heads": 2, "cross_layers": 1, "cross_heads": 2, "mlp_ratio": 2.0,
-                      "max_tokens": 128},
+                      "max_tokens": 128,
+                      "optim": dict(lr=1e-3, warmup_steps=10, total_steps=200, batch_size=8)},
         "mask_decoder": {"image_size": 32, "channels": 32, "min_channels": 8},
         "progress_head": {"hidden": 32},
+        "planner": dict(
+            image_size=32, block_out_channels=(16, 32), attention_levels=(False, True),
+            layers_per_block=1, cross_attention_dim=32, attention_heads=2, norm_num_groups=8,
+            prediction_type="v_prediction",
+            optim=dict(lr=1e-3, warmup_steps=10, total_steps=200, batch_size=8),
+        ),
+        "low_level": dict(
+            image_size=32, patch_size=8, dim=32, encoder_layers=1, heads=2, fusion_blocks=1,
+            mlp_layers=3, mlp_hidden=64, dp_hidden=64, dp_layers=3, dp_train_timesteps=50,
+            dp_inference_steps=8,
+            optim=dict(lr=1e-3, warmup_steps=5, total_steps=200, batch_size=8),
+        ),
+        "data": {"image_size": 32},
+        "inference": {"sampling_steps": 8},
     }),
     "cpu-small": _merge(_dims(128), {
         "object_encoder": {"crop_size": 32, "patch_size": 8, "vit_width": 128, "vit_layers": 2, "vit_heads": 4,
@@ -307,9 +617,23 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "prompt_encoder": {"d_model": 128, "num_layers": 2, "num_heads": 4, "d_ff": 256, "d_kv": 32,
                            "adapter_hidden": 128, "max_vocab_size": 1000},
         "observation": {"hidden": 128},
-        "alignment": {"fusion_layers": 2, "fusion_heads": 4, "cross_layers": 2, "cross_heads": 4, "mlp_ratio": 2.0},
+        "alignment": {"fusion_layers": 2, "fusion_heads": 4, "cross_layers": 2, "cross_heads": 4, "mlp_ratio": 2.0,
+                      "optim": dict(lr=3e-4, warmup_steps=200, total_steps=10_000, batch_size=16)},
         "mask_decoder": {"image_size": 64, "channels": 128, "min_channels": 16},
         "progress_head": {"hidden": 128},
+        "planner": dict(
+            image_size=64, block_out_channels=(32, 64, 128), attention_levels=(False, False, True),
+            layers_per_block=1, cross_attention_dim=128, attention_heads=4, norm_num_groups=16,
+            prediction_type="v_prediction",
+            optim=dict(lr=2e-4, warmup_steps=200, total_steps=20_000, batch_size=16),
+        ),
+        "low_level": dict(
+            image_size=64, patch_size=8, dim=128, encoder_layers=2, heads=4, fusion_blocks=2,
+            mlp_hidden=256, dp_hidden=256, dp_layers=4,
+            optim=dict(lr=3e-4, warmup_steps=200, total_steps=50_000, batch_size=32),
+        ),
+        "data": {"image_size": 64},
+        "inference": {"sampling_steps": 20},
     }),
     # The dataclass defaults are the paper's values. Note: §C.2's counts at width 768 (2 fusion
     # modules x 3 blocks, 2 cross-attention modules x 3 blocks) give a ~99M-parameter alignment
@@ -319,18 +643,23 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 }
 
 
-def preset_config(preset: str, part: str, **overrides) -> ConfigBase:
-    """The config of one part in a preset, with some fields overridden."""
+def _preset(preset: str) -> dict[str, dict[str, Any]]:
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; valid: {sorted(PRESETS)}")
-    if part not in PART_CONFIGS:
-        raise ValueError(f"unknown part {part!r}; valid: {sorted(PART_CONFIGS)}")
-    return PART_CONFIGS[part].from_dict({**PRESETS[preset].get(part, {}), **overrides})
+    return PRESETS[preset]
+
+
+def preset_config(preset: str, part: str, **overrides) -> ConfigBase:
+    """The config of one part in a preset, with some fields overridden."""
+    _preset(preset)
+    if part not in CONFIG_CLASSES:
+        raise ValueError(f"unknown part {part!r}; valid: {sorted(CONFIG_CLASSES)}")
+    return CONFIG_CLASSES[part].from_preset(preset, **overrides)
 
 
 def preset_configs(preset: str, overrides: dict[str, dict[str, Any]] | None = None) -> dict[str, ConfigBase]:
-    """Every part's config in a preset ({part: config}); `overrides` = {part: {field: value}}.
-    The parts' `embed_dim` must agree."""
+    """The alignment model's part configs in a preset ({part: config}, the parts of
+    `PART_CONFIGS`); `overrides` = {part: {field: value}}. The parts' `embed_dim` must agree."""
     overrides = overrides or {}
     unknown = sorted(set(overrides) - set(PART_CONFIGS))
     if unknown:
@@ -345,3 +674,186 @@ def check_embed_dims(cfgs: dict[str, ConfigBase]):
     dims = {part: c.embed_dim for part, c in cfgs.items() if hasattr(c, "embed_dim")}
     if len(set(dims.values())) > 1:
         raise ValueError(f"embed_dim differs between parts: {dims}")
+
+
+# ------------------------------------------------------------------------------ the whole model
+@dataclass
+class CoTDiffusionConfig(ConfigBase):
+    """Every part of CoTDiffusion in one config (see the module docstring), saved as config.json
+    beside the weights. `preset` records the preset it was made from (None: made by hand).
+
+    The parts must agree (checked here, every disagreeing field named):
+
+    - `embed_dim` of the alignment parts and the planner (the prompt tokens' and z_align's width);
+    - `data.image_size` = `planner.image_size` = `low_level.image_size` = `mask_decoder.image_size`;
+    - `len(data.views)` = every part's `num_views`;
+    - `observation.num_end_effectors` = `low_level.num_end_effectors`.
+
+    `for_data(image_size, views)` adapts all of those to a data set at once."""
+
+    part: ClassVar[str] = "cotdiffusion"
+    preset: str | None = None
+    data: DataConfig = field(default_factory=DataConfig)
+    object_encoder: ObjectEncoderConfig = field(default_factory=ObjectEncoderConfig)
+    prompt_encoder: PromptEncoderConfig = field(default_factory=PromptEncoderConfig)
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+    alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
+    mask_decoder: MaskDecoderConfig = field(default_factory=MaskDecoderConfig)
+    progress_head: ProgressHeadConfig = field(default_factory=ProgressHeadConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    low_level: LowLevelConfig = field(default_factory=LowLevelConfig)
+    inference: InferenceConfig = field(default_factory=InferenceConfig)
+
+    #: The fields that must agree, and where they live.
+    AGREEMENT: ClassVar[dict[str, tuple[str, ...]]] = {
+        "embed_dim": tuple(f"{p}.embed_dim" for p in (*PART_CONFIGS, "planner")),
+        "image_size": ("data.image_size", "planner.image_size", "low_level.image_size", "mask_decoder.image_size"),
+        "num_views": ("object_encoder.num_views", "mask_decoder.num_views", "planner.num_views",
+                      "low_level.num_views"),
+        "num_end_effectors": ("observation.num_end_effectors", "low_level.num_end_effectors"),
+    }
+
+    def validate(self):
+        if self.preset is not None:
+            self._one_of("preset", sorted(PRESETS))
+        problems = []
+        for what, paths in self.AGREEMENT.items():
+            values = {p: self.get(p) for p in paths}
+            if what == "num_views":
+                values = {"len(data.views)": len(self.data.views), **values}
+            if len(set(values.values())) > 1:
+                problems.append(f"{what} differs: " + ", ".join(f"{p}={v!r}" for p, v in values.items()))
+        if problems:
+            raise ValueError("CoTDiffusionConfig: the parts disagree: " + "; ".join(problems))
+
+    def get(self, path: str):
+        """The value at a dotted path ("planner.optim.lr")."""
+        value = self
+        for key in path.split("."):
+            value = getattr(value, key)
+        return value
+
+    def parts(self) -> dict[str, ConfigBase]:
+        """{part: config} of every part (not `preset`)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if isinstance(getattr(self, f.name), ConfigBase)}
+
+    def alignment_parts(self) -> dict[str, ConfigBase]:
+        """{part: config} of the alignment model's parts (`agents.alignment.AlignmentModel`)."""
+        return {p: getattr(self, p) for p in PART_CONFIGS}
+
+    @classmethod
+    def from_preset(cls, preset: str, **overrides) -> "CoTDiffusionConfig":
+        """The preset with overrides: a part name with a dict (`planner={"guidance_scale": 3.0}`)
+        and/or dotted keys (`**{"planner.optim.lr": 3e-4}`, values as Python values or, as
+        `parse_overrides` gives them, already typed)."""
+        data: dict[str, Any] = {"preset": preset, **_preset(preset)}
+        return cls.from_dict(merge_dicts(data, nest_overrides(overrides)))
+
+    def with_overrides(self, **overrides) -> "CoTDiffusionConfig":
+        """A copy with overrides as `from_preset` takes them (validated again)."""
+        return type(self).from_dict(merge_dicts(self.to_dict(), nest_overrides(overrides)))
+
+    def for_data(self, image_size: int, views, keep: typing.Iterable[str] = ()) -> "CoTDiffusionConfig":
+        """A copy whose image sizes and view counts are those of the data (`image_size` px,
+        `views` in order). Dotted paths in `keep` (e.g. overrides the user set) are left as
+        they are, so that a disagreement is reported instead of being silently replaced."""
+        keep = set(keep)
+        views = tuple(views)
+        changes = {"data.image_size": image_size, "data.views": list(views)}
+        changes.update({p: image_size for p in self.AGREEMENT["image_size"]})
+        changes.update({p: len(views) for p in self.AGREEMENT["num_views"]})
+        return self.with_overrides(**{p: v for p, v in changes.items() if p not in keep})
+
+
+def nest_overrides(overrides: dict[str, Any]) -> dict[str, Any]:
+    """{"planner.optim.lr": 3e-4, "low_level": {"head": "dp"}} -> nested dicts."""
+    out: dict[str, Any] = {}
+    for key, value in overrides.items():
+        parts = key.split(".")
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"override {key!r}: {p!r} is not a config")
+        leaf = parts[-1]
+        if isinstance(value, dict) and isinstance(node.get(leaf), dict):
+            value = merge_dicts(node[leaf], value)
+        node[leaf] = value
+    return out
+
+
+def parse_overrides(items: typing.Iterable[str], cls: type[ConfigBase] | None = None) -> dict[str, Any]:
+    """CLI overrides `["planner.guidance_scale=3.0", "low_level.head=dp"]` -> {dotted path:
+    typed value}, each path checked against the config classes (an unknown key is refused with
+    the valid ones) and each value parsed as its field's type: int / float / bool (true/false),
+    str as given, None as "none"/"null", tuples as JSON lists or comma-separated items."""
+    cls = cls or CoTDiffusionConfig
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} must be key=value (e.g. planner.guidance_scale=3.0)")
+        key, raw = item.split("=", 1)
+        key = key.strip()
+        out[key] = _parse_value(key, _field_type(cls, key), raw.strip())
+    return out
+
+
+def _field_type(cls: type[ConfigBase], path: str):
+    node, hint = cls, None
+    parts = path.split(".")
+    for i, key in enumerate(parts):
+        if node is None:
+            raise ValueError(f"override {path!r}: {'.'.join(parts[:i])} is not a config")
+        names = {f.name for f in fields(node)}
+        if key not in names:
+            where = ".".join(parts[:i]) or node.__name__
+            raise ValueError(f"override {path!r}: {where} has no field {key!r}; valid: {sorted(names)}")
+        hint = typing.get_type_hints(node)[key]
+        node = _config_class(hint)
+    if node is not None:
+        raise ValueError(f"override {path!r} names a whole config; set its fields ({path}.<field>=...)")
+    return hint
+
+
+def _parse_value(path: str, tp, raw: str):
+    origin = typing.get_origin(tp)
+    if origin in (Union, types.UnionType):
+        args = [t for t in typing.get_args(tp) if t is not type(None)]
+        if raw.lower() in ("none", "null"):
+            return None
+        tp = args[0] if len(args) == 1 else tp
+        origin = typing.get_origin(tp)
+    try:
+        if tp is str:
+            return raw
+        if tp is bool:
+            if raw.lower() in ("true", "1", "yes"):
+                return True
+            if raw.lower() in ("false", "0", "no"):
+                return False
+            raise ValueError("expected true or false")
+        if tp is int:
+            return int(raw)
+        if tp is float:
+            return float(raw)
+        if origin is tuple:
+            inner = typing.get_args(tp)[0]
+            items = json.loads(raw) if raw.startswith("[") else [s for s in raw.split(",") if s.strip()]
+            return tuple(item if not isinstance(item, str) else _parse_value(path, inner, item.strip())
+                         for item in items)
+        return json.loads(raw)
+    except ValueError as err:
+        raise ValueError(f"override {path}={raw!r}: not a valid {_type_name(tp)} ({err})") from None
+
+
+def config_diff(a: dict[str, Any], b: dict[str, Any], prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """(dotted path, value in a, value in b) of every leaf where two config dicts differ."""
+    out = []
+    for key in sorted(set(a) | set(b)):
+        path = f"{prefix}{key}"
+        va, vb = a.get(key, "<absent>"), b.get(key, "<absent>")
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += config_diff(va, vb, path + ".")
+        elif va != vb:
+            out.append((path, va, vb))
+    return out

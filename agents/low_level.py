@@ -18,7 +18,6 @@ then top. Actions are primitives (pose0 x, y, yaw, pose1 x, y, yaw), normalised 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -27,70 +26,9 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps
 from torch import nn
 
-from agents.normalizer import MODES, ActionNormalizer
-from agents.planner import (Config, OptimConfig, _merge, _positive_int, _preset, _require, load_checkpoint,
-                            save_checkpoint)
-
-HEADS = ("gcbc", "dp")
-
-
-@dataclass
-class LowLevelConfig(Config):
-    """The low-level model; the defaults are the `paper` preset (§E.2: width 768 as the ViT,
-    4 ViT layers, 3 cross-attention blocks x 8 heads, a 5-layer MLP). `heads` serves both the
-    encoder and the fusion blocks (the paper's ViT has 24); `mlp_layers` counts the Linear layers of the gcbc head;
-    `dp_*` configure the diffusion-policy head (diffusion_policy's 100 DDPM steps for training,
-    10 DDIM steps for sampling)."""
-
-    head: str = "gcbc"
-    num_views: int = 2
-    image_size: int = 128
-    patch_size: int = 16
-    dim: int = 768
-    heads: int = 8
-    encoder_layers: int = 4
-    fusion_blocks: int = 3
-    mlp_layers: int = 5
-    mlp_hidden: int = 1024
-    dropout: float = 0.0
-    action_dim: int = 6
-    angle_dims: tuple[int, ...] = (2, 5)
-    normalizer: str = "minmax"
-    num_end_effectors: int = 2
-    dp_hidden: int = 1024
-    dp_layers: int = 5
-    dp_train_timesteps: int = 100
-    dp_inference_steps: int = 10
-    dp_beta_schedule: str = "squaredcos_cap_v2"
-    optim: OptimConfig = field(default_factory=lambda: OptimConfig(warmup_steps=500, total_steps=500_000,
-                                                                     batch_size=64))
-
-    def __post_init__(self):
-        name = type(self).__name__
-        _require(self.head in HEADS, name, "head", f"must be one of {HEADS}, got {self.head!r}")
-        for key in ("num_views", "image_size", "patch_size", "dim", "heads", "encoder_layers", "fusion_blocks",
-                    "mlp_layers", "mlp_hidden", "action_dim", "num_end_effectors", "dp_hidden", "dp_layers",
-                    "dp_train_timesteps", "dp_inference_steps"):
-            _positive_int(self, key)
-        _require(self.image_size % self.patch_size == 0, name, "patch_size",
-                 f"{self.patch_size} must divide image_size {self.image_size}")
-        _require(self.dim % self.heads == 0, name, "heads", f"{self.heads} must divide dim {self.dim}")
-        _require(0 <= self.dropout < 1, name, "dropout", f"must be in [0, 1), got {self.dropout!r}")
-        _require(all(isinstance(d, int) and 0 <= d < self.action_dim for d in self.angle_dims)
-                 and len(set(self.angle_dims)) == len(self.angle_dims), name, "angle_dims",
-                 f"must be distinct dims of 0..{self.action_dim - 1}, got {self.angle_dims!r}")
-        _require(self.normalizer in MODES, name, "normalizer", f"must be one of {MODES}, got {self.normalizer!r}")
-        _require(self.dp_inference_steps <= self.dp_train_timesteps, name, "dp_inference_steps",
-                 f"{self.dp_inference_steps} must be <= dp_train_timesteps {self.dp_train_timesteps}")
-        _require(self.dp_beta_schedule in ("linear", "scaled_linear", "squaredcos_cap_v2"), name,
-                 "dp_beta_schedule",
-                 f"must be linear, scaled_linear or squaredcos_cap_v2, got {self.dp_beta_schedule!r}")
-        _require(isinstance(self.optim, OptimConfig), name, "optim", "must be an OptimConfig")
-
-    @classmethod
-    def from_preset(cls, preset: str, **overrides) -> "LowLevelConfig":
-        """The preset's config with `overrides` (nested dicts merge: optim=dict(lr=...))."""
-        return cls.from_dict(_merge(_preset(preset)["low_level"], overrides))
+from agents.config import HEADS, LowLevelConfig
+from agents.normalizer import ActionNormalizer
+from agents.planner import load_checkpoint, save_checkpoint
 
 
 def _transformer_layer(cfg: LowLevelConfig, decoder: bool) -> nn.Module:

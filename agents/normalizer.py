@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-MODES = ("minmax", "meanstd")
+from agents.config import NORMALIZER_MODES as MODES
 
 
 class ActionNormalizer(nn.Module):

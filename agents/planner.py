@@ -22,16 +22,14 @@ one-pair overfit samples the right image after ~120 steps where epsilon needs ~8
 
 Sampling lives in `agents.samplers`. Images go in and come out as uint8 (B, V, 3, H, W).
 
-This module also holds the small config machinery (`Config`, `OptimConfig`, `PRESETS`) and the
-checkpoint and optimiser helpers that `agents.low_level` shares; they move to `agents.config`.
+The configs (`PlannerConfig`, `OptimConfig`, `PRESETS`) live in `agents.config` and are
+re-exported here; this module also holds the checkpoint and optimiser helpers that
+`agents.low_level` shares.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import typing
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -41,196 +39,11 @@ from diffusers.optimization import get_scheduler
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from agents.config import PRESETS, ConfigBase, OptimConfig, PlannerConfig
+
 # ----------------------------------------------------------------------------------- configs
-
-
-class Config:
-    """Base of the typed configs: `to_dict` / `from_dict` round-trip through JSON, and
-    `from_dict` refuses keys the dataclass does not have."""
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict):
-        if not isinstance(data, dict):
-            raise ValueError(f"{cls.__name__}: expected a dict, got {type(data).__name__}")
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - set(fields))
-        if unknown:
-            raise ValueError(f"{cls.__name__}: unknown keys {unknown}; known: {sorted(fields)}")
-        hints = typing.get_type_hints(cls)
-        kwargs = {}
-        for key, value in data.items():
-            hint = hints[key]
-            if isinstance(hint, type) and issubclass(hint, Config) and isinstance(value, dict):
-                # A partial nested dict (optim=dict(lr=...)) overrides this field's own default.
-                default = fields[key].default_factory()
-                value = hint.from_dict({**default.to_dict(), **value})
-            elif typing.get_origin(hint) is tuple and isinstance(value, list):
-                value = tuple(value)  # JSON has no tuples
-            kwargs[key] = value
-        return cls(**kwargs)
-
-
-def _require(ok: bool, cls: str, name: str, message: str) -> None:
-    if not ok:
-        raise ValueError(f"{cls}.{name}: {message}")
-
-
-def _positive_int(cfg, name: str) -> None:
-    value = getattr(cfg, name)
-    _require(isinstance(value, int) and not isinstance(value, bool) and value > 0,
-             type(cfg).__name__, name, f"must be a positive int, got {value!r}")
-
-
-@dataclass
-class OptimConfig(Config):
-    """AdamW with a linear warm-up (§E.1: lr 1e-4, 1k warm-up steps, weight decay 0.01,
-    EMA 0.999, batch 32, 50k steps for the planner; lr 1e-4, 500 warm-up steps, batch 64 for the
-    low-level model). `lr_schedule` is a `diffusers.optimization.get_scheduler` name."""
-
-    lr: float = 1e-4
-    weight_decay: float = 0.01
-    betas: tuple[float, float] = (0.9, 0.999)
-    warmup_steps: int = 1000
-    lr_schedule: str = "constant_with_warmup"
-    total_steps: int = 50_000
-    batch_size: int = 32
-    ema_decay: float = 0.999
-
-    def __post_init__(self):
-        name = type(self).__name__
-        _require(isinstance(self.lr, (int, float)) and self.lr > 0, name, "lr", f"must be > 0, got {self.lr!r}")
-        _require(isinstance(self.weight_decay, (int, float)) and self.weight_decay >= 0, name, "weight_decay",
-                 f"must be >= 0, got {self.weight_decay!r}")
-        _require(len(self.betas) == 2 and all(0 <= b < 1 for b in self.betas), name, "betas",
-                 f"must be two floats in [0, 1), got {self.betas!r}")
-        _require(isinstance(self.warmup_steps, int) and self.warmup_steps >= 0, name, "warmup_steps",
-                 f"must be an int >= 0, got {self.warmup_steps!r}")
-        _require(self.lr_schedule in ("constant", "constant_with_warmup", "linear", "cosine"), name,
-                 "lr_schedule", f"must be constant, constant_with_warmup, linear or cosine, got {self.lr_schedule!r}")
-        _positive_int(self, "total_steps")
-        _positive_int(self, "batch_size")
-        _require(0 <= self.ema_decay < 1, name, "ema_decay", f"must be in [0, 1), got {self.ema_decay!r}")
-
-
-PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
-
-
-@dataclass
-class PlannerConfig(Config):
-    """The visual planner; the defaults are the `paper` preset. `embed_dim` is D of the prompt
-    tokens and z_align (from the prompt encoder / semantic alignment module); `attention_levels[k]`
-    says whether UNet level k (at image_size / 2**k px) has cross-attention blocks; the mid block,
-    at the lowest resolution, always has one. `attention_heads` is the number of heads. §E.1 does
-    not give the UNet's widths; the defaults are a common 128 px pixel-space choice.
-    `prediction_type` is what the UNet predicts: "epsilon" (the noise), "v_prediction" or "sample"."""
-
-    num_views: int = 2
-    image_size: int = 128
-    embed_dim: int = 768
-    block_out_channels: tuple[int, ...] = (128, 256, 256, 512)
-    attention_levels: tuple[bool, ...] = (False, False, True, True)
-    layers_per_block: int = 2
-    cross_attention_dim: int = 768
-    attention_heads: int = 8
-    norm_num_groups: int = 32
-    num_train_timesteps: int = 1000
-    beta_schedule: str = "squaredcos_cap_v2"
-    prediction_type: str = "epsilon"
-    p_uncond: float = 0.1
-    guidance_scale: float = 2.0
-    optim: OptimConfig = field(default_factory=OptimConfig)
-
-    def __post_init__(self):
-        name = type(self).__name__
-        for key in ("num_views", "image_size", "embed_dim", "layers_per_block", "cross_attention_dim",
-                    "attention_heads", "norm_num_groups", "num_train_timesteps"):
-            _positive_int(self, key)
-        _require(len(self.block_out_channels) >= 1
-                 and all(isinstance(c, int) and c > 0 for c in self.block_out_channels),
-                 name, "block_out_channels", f"must be positive ints, got {self.block_out_channels!r}")
-        _require(len(self.attention_levels) == len(self.block_out_channels), name, "attention_levels",
-                 f"needs one bool per entry of block_out_channels ({len(self.block_out_channels)}), "
-                 f"got {self.attention_levels!r}")
-        _require(all(c % self.norm_num_groups == 0 for c in self.block_out_channels), name, "norm_num_groups",
-                 f"{self.norm_num_groups} must divide every block_out_channels entry {self.block_out_channels}")
-        attention_channels = [c for c, a in zip(self.block_out_channels, self.attention_levels) if a]
-        attention_channels.append(self.block_out_channels[-1])
-        _require(all(c % self.attention_heads == 0 for c in attention_channels), name, "attention_heads",
-                 f"{self.attention_heads} must divide the channels of every attention level {attention_channels}")
-        downsamplings = len(self.block_out_channels) - 1
-        _require(self.image_size % 2 ** downsamplings == 0, name, "image_size",
-                 f"{self.image_size} must be divisible by 2**(levels - 1) = {2 ** downsamplings}")
-        _require(self.beta_schedule in ("linear", "scaled_linear", "squaredcos_cap_v2"), name, "beta_schedule",
-                 f"must be linear, scaled_linear or squaredcos_cap_v2, got {self.beta_schedule!r}")
-        _require(self.prediction_type in PREDICTION_TYPES, name, "prediction_type",
-                 f"must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
-        _require(0 <= self.p_uncond < 1, name, "p_uncond", f"must be in [0, 1), got {self.p_uncond!r}")
-        _require(self.guidance_scale >= 1, name, "guidance_scale", f"must be >= 1, got {self.guidance_scale!r}")
-        _require(isinstance(self.optim, OptimConfig), name, "optim", "must be an OptimConfig")
-
-    @property
-    def attention_resolutions(self) -> list[int]:
-        """Side lengths (px) of the feature maps that have attention, the mid block's included."""
-        levels = [k for k, a in enumerate(self.attention_levels) if a] + [len(self.block_out_channels) - 1]
-        return sorted({self.image_size // 2 ** k for k in levels}, reverse=True)
-
-    @classmethod
-    def from_preset(cls, preset: str, **overrides) -> "PlannerConfig":
-        """The preset's config with `overrides` (nested dicts merge: optim=dict(lr=...))."""
-        return cls.from_dict(_merge(_preset(preset)["planner"], overrides))
-
-
-def _preset(preset: str) -> dict:
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
-    return PRESETS[preset]
-
-
-def _merge(base: dict, overrides: dict) -> dict:
-    """`base` updated by `overrides`, nested dicts (`optim`) merged key by key."""
-    merged = dict(base)
-    for key, value in overrides.items():
-        if isinstance(value, dict) and isinstance(merged.get(key), dict):
-            value = _merge(merged[key], value)
-        merged[key] = value
-    return merged
-
-
-#: Presets of the planner and the low-level model (`agents.low_level.LowLevelConfig`): the fields
-#: that differ from the dataclass defaults, which are the paper's. `embed_dim` is the prompt
-#: encoder's and alignment module's (`agents.config`: 32, 128, 768). CPU presets keep attention
-#: at <= 16x16 feature maps (DESIGN §2).
-PRESETS: dict[str, dict[str, dict]] = {
-    "cpu-tiny": {
-        "planner": dict(
-            image_size=32, embed_dim=32, block_out_channels=(16, 32), attention_levels=(False, True),
-            layers_per_block=1, cross_attention_dim=32, attention_heads=2, norm_num_groups=8,
-            optim=dict(lr=1e-3, warmup_steps=10, total_steps=200, batch_size=8),
-        ),
-        "low_level": dict(
-            image_size=32, patch_size=8, dim=32, encoder_layers=1, heads=2, fusion_blocks=1,
-            mlp_layers=3, mlp_hidden=64, dp_hidden=64, dp_layers=3, dp_train_timesteps=50,
-            dp_inference_steps=8,
-            optim=dict(lr=1e-3, warmup_steps=5, total_steps=200, batch_size=8),
-        ),
-    },
-    "cpu-small": {
-        "planner": dict(
-            image_size=64, embed_dim=128, block_out_channels=(32, 64, 128), attention_levels=(False, False, True),
-            layers_per_block=1, cross_attention_dim=128, attention_heads=4, norm_num_groups=16,
-            optim=dict(lr=2e-4, warmup_steps=200, total_steps=20_000, batch_size=16),
-        ),
-        "low_level": dict(
-            image_size=64, patch_size=8, dim=128, encoder_layers=2, heads=4, fusion_blocks=2,
-            mlp_hidden=256, dp_hidden=256, dp_layers=4,
-            optim=dict(lr=3e-4, warmup_steps=200, total_steps=50_000, batch_size=32),
-        ),
-    },
-    "paper": {"planner": {}, "low_level": {}},
-}
+# The configs live in `agents.config`; these names are kept here for the modules that import them.
+Config = ConfigBase
 
 
 # ------------------------------------------------------------------------------ shared helpers

@@ -321,6 +321,31 @@ class KeyframeDataset(Dataset):
                 return range(int(self._offsets[e]), int(self._offsets[e + 1]))
         raise KeyError(f"{file}: no episode {traj} in this dataset")
 
+    def actions(self) -> torch.Tensor:
+        """The primitive action of every sample, in index order: float32 (len(self), 6), equal to
+        `self[i]["action"]` row by row, read from the small primitive arrays only (no image is
+        decoded), e.g. to fit an action normaliser on the training data."""
+        rows = []
+        for e in range(self.num_episodes):
+            fi = int(self._ep_file[e])
+            path, traj = self.files[fi].path, f"traj_{self._ep_id[e]}"
+            try:
+                prims = self._file(fi)[traj]["primitives"]
+                kf = read_array(path, prims["keyframe"])
+                executed = read_array(path, prims["executed"])
+                pose = np.concatenate([read_array(path, prims[k]).reshape(len(kf), -1) for k in PRIMITIVE_KEYS],
+                                      axis=1)
+            except DemoFileError:
+                raise
+            except (KeyError, OSError, RuntimeError, ValueError, TypeError) as err:
+                raise DemoFileError(path, f"cannot read primitives ({type(err).__name__}: {err})", traj) from None
+            by_step = {int(k): i for i, (k, x) in enumerate(zip(kf, executed)) if x and k > 0}
+            for step in range(1, int(self._ep_k[e]) + 1):
+                if step not in by_step:
+                    raise DemoFileError(path, f"no executed primitive leads to keyframe {step}", traj)
+                rows.append(pose[by_step[step]])
+        return torch.from_numpy(np.stack(rows).astype(np.float32))
+
     def _split(self, index: int) -> tuple[int, int]:
         n = len(self)
         if index < 0:

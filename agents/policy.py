@@ -1,0 +1,265 @@
+"""CoTDiffusion as one policy object: the multimodal encoder and semantic alignment module (with
+the mask decoder and progress head of its pre-training), the visual planner and its EMA copy,
+and the low-level head, with the training losses of the three stages of the reference's
+Algorithm 1 and a closed loop ("generate the next subgoal image, then act").
+
+    policy = CoTDiffusionPolicy(CoTDiffusionConfig.from_preset("cpu-tiny"))
+    loss, info = policy(batch, "align")        # a KeyframeDataset batch (collate)
+    policy.save_pretrained("run/policy");  policy = CoTDiffusionPolicy.from_pretrained("run/policy")
+    policy.reset(sample["prompt"], obs0);  action = policy.act(obs)   # None once the chain is done
+
+Stages (`forward(batch, stage) -> (loss, info)`), on a step i = 1..K of an episode:
+
+- `align`: S(x_0, x_{i-1}, P) and S(x_0, x_i, P) each predict the residual mask to the next
+  keyframe (mask decoder) and whether the chain is done / its progress (progress head); the
+  encoder, S and both heads are trained (`agents.alignment.AlignmentModel.forward`).
+- `planner`: forward generation x_{i-1} -> x_i and backward generation x_i -> x_{i-1}, both
+  conditioned on the prompt tokens and z_align = S(x_0, x_{i-1}, P) of the frozen encoder and
+  alignment module (Algorithm 1 updates phi only). The reference writes z_align^i = S(x_0, x_i,
+  P); we condition on the z_align of the image the planner starts from, as in pre-training
+  (there S(x_0, x_i) describes the change x_i -> x_{i+1}) and as at test time, where the next
+  keyframe is not known yet.
+- `low-level`: p_psi(a_i | x_{i-1}, x_i): the primitive that led from keyframe i-1 to
+  keyframe i, given both images and the end effector (the normaliser must be fitted first;
+  `agents.train` fits it on the training data's actions).
+
+The EMA copy of the planner (`planner_ema`, decay `planner.optim.ema_decay`) is updated by the
+trainer after each planner step (`update_ema`) and used by `act` (`inference.use_ema`).
+
+Checkpoints (`save_pretrained`): config.json (the whole `CoTDiffusionConfig`), model.safetensors
+(every weight, the EMA copy and the action normaliser's statistics included; written with
+`safetensors.torch.save_model` because the object encoder is shared and T5 ties its
+embeddings), tokenizer/ (the prompt tokenizer) and normalizer.json (a readable copy of the
+normaliser's statistics; the weights file is what is loaded). `from_pretrained(path)` needs
+nothing else, except the pretrained T5 directory when the config names one
+(`prompt_encoder.text_encoder_path`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+from safetensors.torch import load_model, save_model
+from torch import nn
+
+from agents.alignment import AlignmentModel
+from agents.config import CoTDiffusionConfig
+from agents.ema import make_ema
+from agents.low_level import LowLevelPolicy
+from agents.planner import VisualPlanner, forward_backward_batch, planner_condition
+from agents.samplers import sample
+
+STAGES = ("align", "planner", "low-level")
+#: The config part that holds each stage's optimiser (`<part>.optim`).
+STAGE_PART = {"align": "alignment", "planner": "planner", "low-level": "low_level"}
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+TOKENIZER_DIR = "tokenizer"
+NORMALIZER_NAME = "normalizer.json"
+
+
+def check_stage(stage: str) -> str:
+    if stage not in STAGES:
+        raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
+    return stage
+
+
+def _to_device(batch: Mapping[str, Any], device: torch.device) -> dict:
+    return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+class CoTDiffusionPolicy(nn.Module):
+    """See the module docstring. `cfg` is a `CoTDiffusionConfig`."""
+
+    def __init__(self, cfg: CoTDiffusionConfig):
+        super().__init__()
+        if not isinstance(cfg, CoTDiffusionConfig):
+            raise TypeError(f"cfg must be a CoTDiffusionConfig, got {type(cfg).__name__}")
+        self.cfg = cfg
+        self.alignment = AlignmentModel(cfg.alignment_parts())
+        self.planner = VisualPlanner(cfg.planner)
+        self.planner_ema = make_ema(self.planner, cfg.planner.optim.ema_decay)
+        self.planner_ema.requires_grad_(False)
+        self.low_level = LowLevelPolicy(cfg.low_level)
+        # parameters frozen by the config (e.g. a pretrained T5 with freeze_text_encoder) stay frozen
+        self._frozen = {name for name, p in self.named_parameters() if not p.requires_grad}
+        self._loop: dict[str, Any] | None = None
+        self.last_subgoal: torch.Tensor | None = None
+        self.last_info: dict[str, float] = {}
+
+    # ------------------------------------------------------------------ training
+    @property
+    def device(self) -> torch.device:
+        return self.planner.null_token.device
+
+    def stage_module(self, stage: str) -> nn.Module:
+        """The module a stage trains: `alignment` (encoder, S, mask decoder, progress head),
+        `planner` or `low_level`."""
+        return {"align": self.alignment, "planner": self.planner, "low-level": self.low_level}[check_stage(stage)]
+
+    def set_stage(self, stage: str) -> nn.Module:
+        """Make only `stage_module(stage)` trainable (less what the config freezes); returns it."""
+        module = self.stage_module(stage)
+        trainable = {id(p) for p in module.parameters()}
+        for name, p in self.named_parameters():
+            p.requires_grad_(id(p) in trainable and name not in self._frozen)
+        return module
+
+    def forward(self, batch: Mapping[str, Any], stage: str,
+                generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+        """The loss of `stage` on a `KeyframeDataset` batch (see the module docstring)."""
+        check_stage(stage)
+        batch = _to_device(batch, self.device)
+        if stage == "align":
+            return self.alignment(batch, residual_threshold=self.cfg.data.residual_threshold)
+        if stage == "planner":
+            tokens, mask = self.frozen_condition(batch["x0"], batch["seg0"], batch["x_prev"], batch["seg_prev"],
+                                                 batch["end_effector"], batch["prompt"], _object_ids(batch))
+            kwargs = forward_backward_batch(batch["x_prev"], batch["x_cur"], tokens, mask)
+            return self.planner(**kwargs, generator=generator)
+        return self.low_level(batch["x_prev"], batch["x_cur"], batch["end_effector"], batch["action"],
+                              generator=generator)
+
+    @torch.no_grad()
+    def frozen_condition(self, x0, seg0, x, seg, end_effector, prompts, object_ids=None):
+        """The planner's condition (prompt tokens + z_align of S(x_0, x, P)) from the encoder and
+        alignment module in eval mode, without gradients."""
+        was_training = self.alignment.training
+        self.alignment.eval()
+        try:
+            z, prompt_tokens, prompt_mask = self.alignment.align(x0, seg0, x, seg, end_effector, list(prompts),
+                                                                 object_ids)
+        finally:
+            self.alignment.train(was_training)
+        return planner_condition(prompt_tokens, prompt_mask, z)
+
+    @torch.no_grad()
+    def update_ema(self):
+        """One EMA update of `planner_ema` from `planner` (after each planner optimiser step)."""
+        self.planner_ema.update_parameters(self.planner)
+
+    # ------------------------------------------------------------------ closed loop
+    def reset(self, prompt: Mapping[str, Any], obs: Mapping[str, Any] | None = None, seed: int | None = None):
+        """Start an episode: encode the prompt (`sample["prompt"]` of the dataset) and the
+        initial observation x_0 (`obs`; if None, the first observation given to `act`). Puts
+        the policy in eval mode. `seed` (default `inference.seed`) seeds the sampling noise."""
+        self.eval()
+        device = self.device
+        generator = torch.Generator(device=device)
+        generator.manual_seed(self.cfg.inference.seed if seed is None else int(seed))
+        with torch.no_grad():
+            prompt_tokens, prompt_mask = self.alignment.encoder.encode_prompt([prompt])
+        self._loop = {"prompt_tokens": prompt_tokens, "prompt_mask": prompt_mask, "obs0": None,
+                      "generator": generator, "subgoals": 0}
+        self.last_subgoal, self.last_info = None, {}
+        if obs is not None:
+            self._loop["obs0"] = self._observation_tokens(self._observation(obs))
+
+    def _observation(self, obs: Mapping[str, Any]) -> dict[str, Any]:
+        """The observation as a batch of one: rgb (1, V, 3, H, W) uint8, seg (1, V, H, W) long,
+        end_effector (1,) long, object_ids [[ids]] or None."""
+        for key in ("rgb", "segmentation", "end_effector"):
+            if key not in obs:
+                raise KeyError(f"obs needs {key!r} (rgb, segmentation, end_effector, objects); got {sorted(obs)}")
+        device, cfg = self.device, self.cfg
+        rgb = torch.as_tensor(np.asarray(obs["rgb"]) if not isinstance(obs["rgb"], torch.Tensor) else obs["rgb"])
+        seg = torch.as_tensor(np.asarray(obs["segmentation"]) if not isinstance(obs["segmentation"], torch.Tensor)
+                              else obs["segmentation"])
+        expected = (len(cfg.data.views), 3, cfg.data.image_size, cfg.data.image_size)
+        if rgb.dtype != torch.uint8 or tuple(rgb.shape) != expected:
+            raise ValueError(f"obs['rgb'] must be uint8 {expected} (views {list(cfg.data.views)}), got "
+                             f"{rgb.dtype} {tuple(rgb.shape)}")
+        if tuple(seg.shape) != (expected[0], *expected[2:]):
+            raise ValueError(f"obs['segmentation'] must be {(expected[0], *expected[2:])}, got {tuple(seg.shape)}")
+        objects = obs.get("objects")
+        return {"rgb": rgb[None].to(device), "seg": seg.long()[None].to(device),
+                "end_effector": torch.as_tensor(int(obs["end_effector"]), dtype=torch.long, device=device)[None],
+                "object_ids": None if objects is None else [[int(i) for i in objects]]}
+
+    def _observation_tokens(self, o: dict[str, Any]):
+        with torch.no_grad():
+            return self.alignment.encoder.encode_observation(o["rgb"], o["seg"], o["end_effector"], o["object_ids"])
+
+    @torch.no_grad()
+    def act(self, obs: Mapping[str, Any]) -> np.ndarray | None:
+        """One step of the closed loop: z_align of (x_0, obs, prompt); None if the progress head
+        says the chain is done (or `inference.max_subgoals` subgoals were drawn); else the next
+        subgoal image from the current one (planner sampler, EMA weights, CFG), kept as
+        `last_subgoal` (uint8 (V, 3, H, W)), and the low-level head's primitive action towards it:
+        float32 (6,) = pose0 x, y, yaw, pose1 x, y, yaw (as the dataset's `action`).
+
+        `obs`: rgb (V, 3, H, W) uint8, segmentation (V, H, W), end_effector int, objects
+        {segmentation id: info} (the ids that are objects; other ids are ignored)."""
+        if self._loop is None:
+            raise RuntimeError("call reset(prompt, obs) before act(obs)")
+        loop, cfg = self._loop, self.cfg
+        o = self._observation(obs)
+        tokens, mask = self._observation_tokens(o)
+        if loop["obs0"] is None:
+            loop["obs0"] = (tokens, mask)
+        obs0, obs0_mask = loop["obs0"]
+        z = self.alignment.alignment(obs0, obs0_mask, tokens, mask, loop["prompt_tokens"], loop["prompt_mask"])
+        done_logit, progress = self.alignment.progress_head(z)
+        done_prob = torch.sigmoid(done_logit).item()
+        self.last_info = {"done_prob": done_prob, "progress": progress.item(), "subgoals": loop["subgoals"]}
+        limit = cfg.inference.max_subgoals
+        if done_prob >= cfg.inference.done_threshold or (limit is not None and loop["subgoals"] >= limit):
+            self.last_info["done"] = True
+            return None
+        planner = self.planner_ema.module if cfg.inference.use_ema else self.planner
+        cond, cond_mask = planner_condition(loop["prompt_tokens"], loop["prompt_mask"], z)
+        subgoal = sample(planner, o["rgb"], cond, cond_mask, sampler=cfg.inference.sampler,
+                         steps=cfg.inference.sampling_steps, generator=loop["generator"])
+        action = self.low_level.act(o["rgb"], subgoal, o["end_effector"], generator=loop["generator"])
+        loop["subgoals"] += 1
+        self.last_subgoal = subgoal[0]
+        self.last_info.update(done=False, subgoals=loop["subgoals"])
+        return action[0].float().cpu().numpy()
+
+    # ------------------------------------------------------------------ checkpoints
+    def save_pretrained(self, path: str | os.PathLike) -> Path:
+        """Write config.json, model.safetensors, tokenizer/ and normalizer.json into `path`."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        self.cfg.save(path / CONFIG_NAME)
+        save_model(self, str(path / WEIGHTS_NAME))
+        self.alignment.encoder.prompt.tokenizer.save_pretrained(path / TOKENIZER_DIR)
+        norm = self.low_level.normalizer
+        stats = {k: getattr(norm, k).tolist() for k in ("low", "high", "shift", "scale")}
+        (path / NORMALIZER_NAME).write_text(json.dumps(
+            {"mode": norm.mode, "fitted": bool(norm.fitted), "angle_dims": list(norm.angle_dims),
+             "linear_dims": list(norm.linear_dims), **stats}, indent=2) + "\n")
+        return path
+
+    @classmethod
+    def from_pretrained(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> "CoTDiffusionPolicy":
+        """Rebuild from a `save_pretrained` directory (the tokenizer from its tokenizer/)."""
+        path = Path(path)
+        for name in (CONFIG_NAME, WEIGHTS_NAME, TOKENIZER_DIR):
+            if not (path / name).exists():
+                raise FileNotFoundError(f"{path}: no {name}; not a CoTDiffusionPolicy checkpoint "
+                                        f"(save_pretrained writes {CONFIG_NAME}, {WEIGHTS_NAME}, {TOKENIZER_DIR}/)")
+        cfg = CoTDiffusionConfig.load(path / CONFIG_NAME)
+        policy = cls(cfg.with_overrides(**{"prompt_encoder.tokenizer_path": str(path / TOKENIZER_DIR)}))
+        policy.cfg = cfg  # as saved: the tokenizer path is where this copy was read from, not part of the model
+        load_model(policy, str(path / WEIGHTS_NAME), device=str(device))
+        return policy.to(device)
+
+    def num_parameters(self) -> dict[str, int]:
+        """Trainable-size of each part (the EMA copy not counted)."""
+        parts = {"encoder": self.alignment.encoder, "alignment": self.alignment.alignment,
+                 "mask_decoder": self.alignment.mask_decoder, "progress_head": self.alignment.progress_head,
+                 "planner": self.planner, "low_level": self.low_level}
+        return {k: sum(p.numel() for p in m.parameters()) for k, m in parts.items()}
+
+
+def _object_ids(batch: Mapping[str, Any]):
+    return [[int(i) for i in o] for o in batch["objects"]] if "objects" in batch else None
+
+
+__all__ = ["STAGES", "STAGE_PART", "CoTDiffusionPolicy", "check_stage"]

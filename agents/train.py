@@ -1,0 +1,490 @@
+"""Train CoTDiffusion on keyframe demonstrations: the three stages of the reference's Algorithm 1.
+
+    python -m agents.train --data data/demos --out runs/tiny --preset cpu-tiny --stage all --steps 200
+    python -m agents.train --data data/demos --out runs/small --preset cpu-small --stage align --steps 10000
+    python -m agents.train --data data/demos --out runs/small --preset cpu-small --stage planner \\
+        --steps 20000 --resume --set planner.guidance_scale=3.0        # continues the same run
+    accelerate launch --num_processes 8 -m agents.train --data ... --preset paper --stage planner ...
+
+Stages: `align` (encoder + semantic alignment module with its mask decoder and progress head),
+`planner` (the visual planner on the frozen alignment module; its EMA copy is updated every
+step), `low-level` (the low-level head; the action normaliser is fitted on the training data's
+actions first); `all` runs the three in that order. `--steps N` is each stage's number of
+optimiser steps (its `<part>.optim.total_steps`); `--batch-size B` the per-process batch of
+every stage run (default: each stage's `optim.batch_size` from the preset).
+
+The run directory:
+
+    RUN/config.json         the model's CoTDiffusionConfig (as saved with every checkpoint)
+    RUN/metrics.jsonl       one JSON record per step: stage, step, epoch, loss and its terms, lr,
+                            grad_norm, samples_per_s (data wait included), compute_s
+    RUN/tensorboard/        the same scalars, for TensorBoard
+    RUN/checkpoint/         the latest checkpoint: a `CoTDiffusionPolicy.save_pretrained` directory
+                            + training_state.pt (stage, step, optimiser, LR scheduler, data order)
+                            + rng_state_<rank>.pt; written every --save-every steps and at the end
+                            of each stage, atomically (a temporary directory renamed)
+    RUN/policy/             the trained policy after the last stage (`CoTDiffusionPolicy.from_pretrained`)
+
+`--resume` continues from RUN/checkpoint: weights, EMA, optimiser, scheduler, RNG and the data
+position are restored, so on CPU a resumed run gives the same losses, bit for bit, as one that
+was never interrupted. The data order is a permutation seeded by (seed, stage, epoch)
+(`ResumableBatches`), and the checkpoint stores the epoch and the position within it. The model config requested (preset, --set,
+--low-level) must equal the checkpoint's: a mismatch is refused, naming the fields; a stage's
+`optim.total_steps` may grow (train further). Stages already trained to --steps are skipped,
+so `--stage align` then `--stage planner --resume` is the same as `--stage all`.
+
+Runs unchanged under `accelerate launch` on many GPUs (each process reads its own slice of
+every global batch; `--batch-size` is per process) and on CPU as a plain process (one torch
+thread by default: `--threads`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import random
+import shutil
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from accelerate import Accelerator
+from accelerate.utils import DistributedDataParallelKwargs, set_seed
+from safetensors.torch import load_model
+from torch.utils.data import DataLoader, Sampler
+from tqdm.auto import tqdm
+
+from agents.config import CoTDiffusionConfig, PRESETS, config_diff, parse_overrides
+from agents.planner import make_lr_scheduler, make_optimizer
+from agents.policy import STAGE_PART, STAGES, WEIGHTS_NAME, CoTDiffusionPolicy
+from cotd_maniskill.dataset import KeyframeDataset, collate
+from cotd_maniskill.demo_format import DemoFileError
+
+CHECKPOINT_DIR = "checkpoint"
+POLICY_DIR = "policy"
+STATE_NAME = "training_state.pt"
+#: Config fields that may differ between a checkpoint and the run that resumes it: where the
+#: tokenizer was read from and how the closed loop samples (the guidance scale included); the
+#: optimisers are checked per stage (`check_resume_config`).
+RESUME_FREE = ("prompt_encoder.tokenizer_path", "inference.", "planner.guidance_scale")
+
+
+class TrainError(RuntimeError):
+    """A run that cannot start or go on; the message says why and what to do."""
+
+
+# ---------------------------------------------------------------------------------- data order
+def epoch_permutation(n: int, seed: int, stage: str, epoch: int) -> np.ndarray:
+    """The order of the n samples in one epoch of one stage: a permutation seeded by
+    (seed, stage, epoch) only, so any run (and any process) can rebuild it."""
+    rng = np.random.default_rng([seed, STAGES.index(stage), epoch])
+    return rng.permutation(n)
+
+
+def advance(epoch: int, position: int, n: int, global_batch: int) -> tuple[int, int]:
+    """The data position after one global batch: the next epoch starts once the permutation is used up."""
+    position += global_batch
+    return (epoch + 1, 0) if position >= n else (epoch, position)
+
+
+class ResumableBatches(Sampler):
+    """An endless stream of batches from (epoch, position) on, epoch after epoch: global batches
+    of `batch_size * world` consecutive entries of each epoch's permutation (`epoch_permutation`),
+    of which process `rank` takes its slice; an epoch's last global batch may be shorter. The
+    training loop follows the position with `advance` (the loader's workers read ahead), so a
+    checkpoint stores where the next batch starts."""
+
+    def __init__(self, n: int, batch_size: int, seed: int, stage: str, epoch: int = 0, position: int = 0,
+                 rank: int = 0, world: int = 1):
+        self.n, self.batch_size, self.seed, self.stage = n, batch_size, seed, stage
+        self.epoch, self.position, self.rank, self.world = epoch, position, rank, world
+
+    def __iter__(self):
+        epoch, position, order = self.epoch, self.position, None
+        glob_size = self.batch_size * self.world
+        while True:
+            if order is None:
+                order = epoch_permutation(self.n, self.seed, self.stage, epoch)
+            glob = order[position:position + glob_size]
+            mine = glob[self.rank * self.batch_size:(self.rank + 1) * self.batch_size]
+            if len(mine) == 0:  # a short last global batch: this process repeats a sample, not nothing
+                mine = glob[-1:]
+            yield [int(i) for i in mine]
+            new_epoch, position = advance(epoch, position, self.n, glob_size)
+            if new_epoch != epoch:
+                epoch, order = new_epoch, None
+
+
+# ---------------------------------------------------------------------------------- RNG state
+def rng_state() -> dict[str, Any]:
+    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]):
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def stage_seed(seed: int, stage: str, rank: int) -> int:
+    """The seed of a stage's model randomness (noise, timesteps, CFG drop) in one process."""
+    return int(np.random.SeedSequence([seed, STAGES.index(stage), rank]).generate_state(1)[0])
+
+
+# ---------------------------------------------------------------------------------- logging
+class MetricsLog:
+    """metrics.jsonl (and TensorBoard scalars when the package is installed), main process only."""
+
+    def __init__(self, run: Path, enabled: bool, keep: tuple[str, int] | None = None):
+        self.enabled = enabled
+        self.path = run / "metrics.jsonl"
+        self.writer = None
+        if not enabled:
+            return
+        if keep is not None:
+            self._truncate(*keep)
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.writer = SummaryWriter(str(run / "tensorboard"))
+        self.fh = open(self.path, "a")
+
+    def _truncate(self, stage: str, step: int):
+        """On resume: drop records after the checkpoint (stage, step), which will be redone."""
+        if not self.path.exists():
+            return
+        kept = []
+        for line in self.path.read_text().splitlines():
+            rec = json.loads(line)
+            s = STAGES.index(rec["stage"])
+            if s < STAGES.index(stage) or (s == STAGES.index(stage) and rec["step"] <= step):
+                kept.append(line)
+        self.path.write_text("".join(line + "\n" for line in kept))
+
+    def log(self, record: dict[str, Any]):
+        if not self.enabled:
+            return
+        self.fh.write(json.dumps(record) + "\n")
+        self.fh.flush()
+        if self.writer is not None:
+            for key, value in record.items():
+                if isinstance(value, (int, float)) and key not in ("step", "epoch"):
+                    self.writer.add_scalar(f"{record['stage']}/{key}", value, record["step"])
+
+    def close(self):
+        if self.enabled:
+            self.fh.close()
+            if self.writer is not None:
+                self.writer.close()
+
+
+# ---------------------------------------------------------------------------------- config
+def requested_config(args, overrides: dict[str, Any], dataset: KeyframeDataset,
+                     stages: list[str]) -> CoTDiffusionConfig:
+    """Preset + --low-level + --steps / --batch-size (of the stages run) + --set, adapted to the
+    data's image size and views (unless --set gives them: then a disagreement is an error)."""
+    derived: dict[str, Any] = {"low_level.head": args.low_level}
+    for stage in stages:
+        part = STAGE_PART[stage]
+        if args.steps is not None:
+            derived[f"{part}.optim.total_steps"] = args.steps
+        if args.batch_size is not None:
+            derived[f"{part}.optim.batch_size"] = args.batch_size
+    for key in overrides:
+        if key in derived and key != "low_level.head":
+            raise TrainError(f"--set {key} conflicts with the command-line flag that sets it; give one of them")
+    if "low_level.head" in overrides and overrides["low_level.head"] != args.low_level:
+        raise TrainError(f"--set low_level.head={overrides['low_level.head']} conflicts with "
+                         f"--low-level {args.low_level}")
+    try:
+        cfg = CoTDiffusionConfig.from_preset(args.preset, **{**derived, **overrides})
+        return cfg.for_data(dataset.files[0].obs_res, dataset.views, keep=overrides)
+    except ValueError as err:
+        raise TrainError(f"invalid config: {err}") from None
+
+
+def check_resume_config(saved: CoTDiffusionConfig, wanted: CoTDiffusionConfig, resumed_stage: str | None,
+                        path: Path) -> None:
+    """Refuse a checkpoint whose model differs from the one requested, naming the fields. The
+    optimiser of the stage that goes on from the checkpoint (`resumed_stage`) must match too,
+    but for its total_steps (a stage may be trained further)."""
+    diffs = []
+    for key, a, b in config_diff(saved.to_dict(), wanted.to_dict()):
+        if key.startswith(RESUME_FREE):
+            continue
+        if ".optim." in key:
+            part = key.split(".optim.")[0]
+            if resumed_stage is None or part != STAGE_PART[resumed_stage] or key.endswith(".total_steps"):
+                continue
+        diffs.append(f"{key}: checkpoint {a!r}, requested {b!r}")
+    if diffs:
+        shown = diffs[:12] + ([f"... and {len(diffs) - 12} more"] if len(diffs) > 12 else [])
+        raise TrainError(f"the checkpoint {path} does not match the requested model "
+                         f"({len(diffs)} field(s) differ):\n  " + "\n  ".join(shown) +
+                         "\nresume with the same --preset / --low-level / --set, or train into a new --out")
+
+
+# ---------------------------------------------------------------------------------- checkpoints
+def save_checkpoint(accelerator: Accelerator, run: Path, policy: CoTDiffusionPolicy, state: dict[str, Any]):
+    """Write RUN/checkpoint atomically (RUN/checkpoint.tmp renamed)."""
+    tmp, final, old = run / f"{CHECKPOINT_DIR}.tmp", run / CHECKPOINT_DIR, run / f"{CHECKPOINT_DIR}.old"
+    if accelerator.is_main_process:
+        shutil.rmtree(tmp, ignore_errors=True)
+        policy.save_pretrained(tmp)
+        torch.save(state, tmp / STATE_NAME)
+    accelerator.wait_for_everyone()
+    torch.save(rng_state(), tmp / f"rng_state_{accelerator.process_index}.pt")
+    accelerator.wait_for_everyone()
+    if accelerator.is_main_process:
+        if final.exists():
+            shutil.rmtree(old, ignore_errors=True)
+            final.rename(old)
+        tmp.rename(final)
+        shutil.rmtree(old, ignore_errors=True)
+    accelerator.wait_for_everyone()
+
+
+def load_training_state(path: Path) -> dict[str, Any]:
+    return torch.load(path / STATE_NAME, weights_only=False)
+
+
+# ---------------------------------------------------------------------------------- training
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m agents.train", description=__doc__.split("\n\n")[0],
+                                epilog="examples:\n" + __doc__.split("\n\n")[1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", required=True, nargs="+", help="demonstration files or directories (gen_demos output)")
+    p.add_argument("--out", required=True, type=Path, help="run directory")
+    p.add_argument("--low-level", default="gcbc", choices=("gcbc", "dp"), help="low-level head")
+    p.add_argument("--stage", default="all", choices=(*STAGES, "all"))
+    p.add_argument("--preset", default="cpu-tiny", choices=sorted(PRESETS))
+    p.add_argument("--steps", type=int, default=None,
+                   help="optimiser steps of each stage run (default: the preset's <part>.optim.total_steps)")
+    p.add_argument("--batch-size", type=int, default=None, help="per-process batch (default: the preset's)")
+    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue RUN/checkpoint (start fresh if there is none)")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="config overrides by dotted path, e.g. planner.guidance_scale=3.0 low_level.dp_layers=4")
+    p.add_argument("--save-every", type=int, default=500, help="checkpoint every N steps (and at each stage's end)")
+    p.add_argument("--log-every", type=int, default=1, help="write metrics every N steps")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: 1 on CPU, torch's on GPU)")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    args = p.parse_args(argv)
+    for name in ("steps", "batch_size", "save_every", "log_every", "threads"):
+        value = getattr(args, name)
+        if value is not None and value <= 0:
+            p.error(f"--{name.replace('_', '-')} must be > 0, got {value}")
+    if args.workers < 0:
+        p.error(f"--workers must be >= 0, got {args.workers}")
+    return args
+
+
+def main(argv=None) -> dict[str, Any]:
+    """Run the training; returns a summary {stage: {steps, loss, samples_per_s, seconds}, "run": path}.
+    Raises TrainError (and DemoFileError for damaged data) with a message saying what is wrong."""
+    args = parse_args(argv)
+    accelerator = Accelerator(kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    elif accelerator.device.type == "cpu":
+        torch.set_num_threads(1)
+    stages = list(STAGES) if args.stage == "all" else [args.stage]
+    run: Path = args.out
+    try:
+        overrides = parse_overrides(args.set or [])
+    except ValueError as err:
+        raise TrainError(f"--set: {err}") from None
+    try:
+        dataset = KeyframeDataset(args.data, views=overrides.get("data.views"))
+    except (DemoFileError, FileNotFoundError) as err:
+        raise TrainError(f"--data {' '.join(map(str, args.data))}: {err}") from None
+    cfg = requested_config(args, overrides, dataset, stages)
+
+    # ---- resume: the checkpoint's stage progress, and its config checked against the request
+    ckpt = run / CHECKPOINT_DIR
+    if not ckpt.exists() and (run / f"{CHECKPOINT_DIR}.old").exists() and accelerator.is_main_process:
+        (run / f"{CHECKPOINT_DIR}.old").rename(ckpt)  # a run killed while replacing its checkpoint
+    accelerator.wait_for_everyone()
+    state: dict[str, Any] | None = None
+    if ckpt.exists() and not args.resume:
+        raise TrainError(f"{run} already has a checkpoint ({ckpt}); pass --resume to continue it, "
+                         f"or train into a new --out")
+    done: dict[str, int] = {}  # stage -> steps of the stages completed
+    if args.resume and ckpt.exists():
+        state = load_training_state(ckpt)
+        done = dict(state["stages_done"])
+        saved = CoTDiffusionConfig.load(ckpt / "config.json")
+        # the stages not run now keep the optimiser they were trained with
+        cfg = cfg.with_overrides(**{f"{STAGE_PART[s]}.optim": saved.get(f"{STAGE_PART[s]}.optim").to_dict()
+                                    for s in STAGES if s not in stages})
+        goes_on = state["stage"] in stages and state["step"] < cfg.get(f"{STAGE_PART[state['stage']]}.optim.total_steps")
+        check_resume_config(saved, cfg, state["stage"] if goes_on else None, ckpt)
+        if goes_on and state["seed"] != args.seed:
+            raise TrainError(f"{ckpt} was trained with --seed {state['seed']}; resume it with the same seed")
+        if goes_on and state["world_size"] != accelerator.num_processes:
+            raise TrainError(f"{ckpt} was written by {state['world_size']} processes, this run has "
+                             f"{accelerator.num_processes}: resume a stage with the same number of processes")
+    elif args.resume and accelerator.is_main_process:
+        print(f"agents.train: no checkpoint in {run}; starting a new run", file=sys.stderr)
+    progress = dict(done)
+    if state is not None:
+        progress[state["stage"]] = state["step"]
+    for stage in stages:  # a stage trained further after a later stage was trained on it: refused
+        if progress.get(stage, 0) < cfg.get(f"{STAGE_PART[stage]}.optim.total_steps"):
+            later = [s for s in STAGES[STAGES.index(stage) + 1:] if progress.get(s, 0) > 0]
+            if later:
+                raise TrainError(f"{run}: cannot train {stage} further ({progress.get(stage, 0)} steps) after "
+                                 f"{', '.join(later)} was trained on it; train into a new --out")
+
+    set_seed(args.seed)  # the initial weights: the same in every process and every run of this seed
+    policy = CoTDiffusionPolicy(cfg)
+    if state is not None:
+        load_model(policy, str(ckpt / WEIGHTS_NAME))
+    policy.to(accelerator.device)
+    if accelerator.is_main_process:
+        run.mkdir(parents=True, exist_ok=True)
+        cfg.save(run / "config.json")
+    log = MetricsLog(run, accelerator.is_main_process, (state["stage"], state["step"]) if state else None)
+    summary: dict[str, Any] = {"run": str(run)}
+    try:
+        for stage in stages:
+            resume = state if state is not None and state["stage"] == stage else None
+            summary[stage] = train_stage(accelerator, args, cfg, policy, dataset, stage, done, resume, log, run)
+            done[stage] = summary[stage]["steps"]
+    finally:
+        log.close()
+    if accelerator.is_main_process:
+        shutil.rmtree(run / POLICY_DIR, ignore_errors=True)
+        accelerator.unwrap_model(policy).save_pretrained(run / POLICY_DIR)
+    accelerator.wait_for_everyone()
+    return summary
+
+
+def train_stage(accelerator: Accelerator, args, cfg: CoTDiffusionConfig, policy: CoTDiffusionPolicy,
+                dataset: KeyframeDataset, stage: str, done: dict[str, int], resume: dict[str, Any] | None,
+                log: MetricsLog, run: Path) -> dict[str, Any]:
+    optim = cfg.get(f"{STAGE_PART[stage]}.optim")
+    total, batch_size = optim.total_steps, optim.batch_size
+    step = resume["step"] if resume is not None else done.get(stage, 0)
+    if step >= total:
+        if accelerator.is_main_process:
+            print(f"agents.train: {stage} already has {step} steps (>= --steps {total}); skipped", file=sys.stderr)
+        return {"steps": step, "skipped": True}
+    if stage == "planner" and not done.get("align") and step == 0 and accelerator.is_main_process:
+        warnings.warn("training the planner on an untrained alignment module: run --stage align first "
+                      "(then --stage planner --resume), or --stage all", stacklevel=2)
+
+    module = policy.set_stage(stage)
+    if stage == "low-level" and step == 0:
+        policy.low_level.normalizer.fit(dataset.actions().to(accelerator.device))
+    optimizer = make_optimizer(module, optim)
+    scheduler = make_lr_scheduler(optimizer, optim)
+    epoch, position = 0, 0
+    if resume is not None:
+        optimizer.load_state_dict(resume["optimizer"])
+        scheduler.load_state_dict(resume["scheduler"])
+        epoch, position = resume["epoch"], resume["position"]
+        set_rng_state(torch.load(run / CHECKPOINT_DIR / f"rng_state_{accelerator.process_index}.pt",
+                                 weights_only=False))
+    else:
+        seed = stage_seed(args.seed, stage, accelerator.process_index)
+        random.seed(seed)
+        np.random.seed(seed % 2 ** 32)
+        torch.manual_seed(seed)
+    # the scheduler is stepped here once per optimiser step (not through accelerate, which would
+    # step it once per process), so the LR schedule counts optimiser steps on any number of GPUs
+    model, optimizer = accelerator.prepare(policy, optimizer)
+    model.train()
+    # the frozen alignment module is evaluated in eval mode by the planner stage (frozen_condition)
+
+    n, world, rank = len(dataset), accelerator.num_processes, accelerator.process_index
+    bar = tqdm(total=total, initial=step, desc=stage, disable=args.no_progress or not accelerator.is_main_process,
+               dynamic_ncols=True)
+    last: dict[str, Any] = {}
+    samples, t_start = 0, time.perf_counter()
+
+    def checkpoint(stage_done: bool):
+        state = {"stage": stage, "step": step, "stage_done": stage_done, "epoch": epoch, "position": position,
+                 "stages_done": {**{k: v for k, v in done.items() if k != stage}, **({stage: step} if stage_done else {})},
+                 "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                 "seed": args.seed, "world_size": world, "batch_size": batch_size}
+        save_checkpoint(accelerator, run, accelerator.unwrap_model(model), state)
+
+    sampler = ResumableBatches(n, batch_size, args.seed, stage, epoch, position, rank, world)
+    # the loader draws its workers' base seed from its own generator, not from the global RNG that
+    # the model's noise uses, so that making it anew on resume changes nothing
+    loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=collate, num_workers=args.workers,
+                        generator=torch.Generator().manual_seed(stage_seed(args.seed, stage, rank)))
+    batches = iter(loader)
+    t_last = time.perf_counter()
+    while step < total:
+        batch = next(batches)
+        t0 = time.perf_counter()
+        loss, info = model(batch, stage)
+        mean_loss = accelerator.reduce(loss.detach(), "mean").item()
+        if not math.isfinite(mean_loss):
+            raise TrainError(f"stage {stage}, step {step + 1}: the loss is {mean_loss} (not finite); "
+                             f"lower the learning rate ({STAGE_PART[stage]}.optim.lr = {optim.lr}) or check "
+                             f"the data; the last checkpoint is in {run / CHECKPOINT_DIR}")
+        accelerator.backward(loss)
+        grad_norm = None
+        if optim.max_grad_norm is not None:
+            grad_norm = accelerator.clip_grad_norm_([p for p in module.parameters() if p.requires_grad],
+                                                    optim.max_grad_norm)
+        lr = scheduler.get_last_lr()[0]  # the rate of this step
+        optimizer.step()
+        scheduler.step()
+        optimizer.zero_grad(set_to_none=True)
+        if stage == "planner":
+            accelerator.unwrap_model(model).update_ema()
+        step += 1
+        epoch, position = advance(epoch, position, n, batch_size * world)
+        this_batch = len(batch["index"]) * world
+        samples += this_batch
+        now = time.perf_counter()
+        last = {"stage": stage, "step": step, "epoch": epoch, "loss": mean_loss,
+                **{k: v for k, v in info.items() if k != "loss" and isinstance(v, (int, float))},
+                "lr": lr, "grad_norm": None if grad_norm is None else float(grad_norm),
+                # samples_per_s counts the wait for data too; compute_s is the model's share
+                "samples_per_s": this_batch / (now - t_last), "compute_s": now - t0, "time": time.time()}
+        t_last = now
+        if step % args.log_every == 0 or step == total:
+            log.log(last)
+        bar.update(1)
+        bar.set_postfix(loss=f"{mean_loss:.4f}")
+        if step % args.save_every == 0 and step < total:
+            checkpoint(stage_done=False)
+    del batches  # stops the loader's workers
+    bar.close()
+    checkpoint(stage_done=True)
+    elapsed = time.perf_counter() - t_start
+    return {"steps": step, "loss": last.get("loss"), "samples_per_s": samples / elapsed if elapsed else None,
+            "seconds": elapsed}
+
+
+def cli(argv=None) -> int:
+    try:
+        summary = main(argv)
+    except (TrainError, DemoFileError) as err:
+        print(f"agents.train: error: {err}", file=sys.stderr)
+        return 2
+    for stage in STAGES:
+        if stage in summary and not summary[stage].get("skipped"):
+            s = summary[stage]
+            print(f"{stage}: {s['steps']} steps, last loss {s['loss']:.4f}, {s['samples_per_s']:.1f} samples/s")
+    print(f"policy: {Path(summary['run']) / POLICY_DIR}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

@@ -1,0 +1,279 @@
+"""CoTDiffusion as one policy and its trainer (`agents.config`'s `CoTDiffusionConfig`,
+`agents.policy`, `agents.train`) at the `cpu-tiny` preset, on 32 px SweepWithoutExceeding
+demonstrations generated once for the module (3 episodes, 4 keyframe samples)."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from agents import low_level as low_level_module
+from agents import planner as planner_module
+from agents import train
+from agents.config import (CoTDiffusionConfig, LowLevelConfig, OptimConfig, PlannerConfig, config_diff,
+                           parse_overrides)
+from agents.planner import make_optimizer
+from agents.policy import STAGE_PART, CoTDiffusionPolicy
+from cotd_maniskill import gen_demos
+from cotd_maniskill.dataset import KeyframeDataset, collate
+
+ROOT = Path(__file__).parents[1]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread(one_torch_thread):
+    """Every test here runs on one torch thread (see conftest)."""
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("demos")
+    gen_demos.main(["--task", "constraints", "--num-episodes", "3", "--obs-res", "32", "--out", str(out)])
+    return out
+
+
+@pytest.fixture(scope="module")
+def dataset(demos) -> KeyframeDataset:
+    return KeyframeDataset(demos)
+
+
+@pytest.fixture(scope="module")
+def batch(dataset) -> dict:
+    return collate([dataset[i] for i in range(len(dataset))])
+
+
+def tiny_config(dataset, **overrides) -> CoTDiffusionConfig:
+    return CoTDiffusionConfig.from_preset("cpu-tiny", **overrides).for_data(dataset.files[0].obs_res, dataset.views)
+
+
+def test_dataset_actions_are_the_samples_actions(dataset, batch):
+    """What the trainer fits the action normaliser on (read without decoding images)."""
+    assert torch.equal(dataset.actions(), batch["action"])
+
+
+def make_policy(dataset, seed=0, **overrides) -> CoTDiffusionPolicy:
+    torch.manual_seed(seed)
+    policy = CoTDiffusionPolicy(tiny_config(dataset, **overrides))
+    policy.low_level.normalizer.fit(dataset.actions())
+    return policy
+
+
+def obs_of(sample: dict, frame: str = "prev") -> dict:
+    key = {"0": ("x0", "seg0"), "prev": ("x_prev", "seg_prev"), "cur": ("x_cur", "seg_cur")}[frame]
+    return {"rgb": sample[key[0]], "segmentation": sample[key[1]], "end_effector": int(sample["end_effector"]),
+            "objects": sample["objects"]}
+
+
+def run_train(data, out, *args) -> dict:
+    return train.main(["--data", str(data), "--out", str(out), "--no-progress", *map(str, args)])
+
+
+def losses(run: Path, stage: str) -> list[float]:
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    return [r["loss"] for r in records if r["stage"] == stage]
+
+
+# ------------------------------------------------------------------------------------ config
+def test_one_config_with_dotted_overrides_and_named_mismatches(dataset):
+    cfg = CoTDiffusionConfig.from_preset("cpu-tiny", **parse_overrides(
+        ["planner.guidance_scale=3.0", "low_level.head=dp", "planner.optim.lr=3e-4", "inference.max_subgoals=none",
+         "planner.attention_levels=false,true"]))
+    assert (cfg.planner.guidance_scale, cfg.low_level.head, cfg.planner.optim.lr) == (3.0, "dp", 3e-4)
+    assert cfg.planner.optim.warmup_steps == 10  # a nested override changes only its field
+    assert cfg.planner.prediction_type == "v_prediction" and cfg.alignment.optim.batch_size == 8
+    assert CoTDiffusionConfig.from_json(cfg.to_json()) == cfg
+    # the part configs are the ones the modules use
+    assert planner_module.PlannerConfig is PlannerConfig and low_level_module.LowLevelConfig is LowLevelConfig
+    assert planner_module.OptimConfig is OptimConfig
+    with pytest.raises(ValueError, match=r"planner has no field 'guidanc'.*guidance_scale"):
+        parse_overrides(["planner.guidanc=3"])
+    with pytest.raises(ValueError, match=r"planner.optim.lr='fast': not a valid float"):
+        parse_overrides(["planner.optim.lr=fast"])
+    with pytest.raises(ValueError, match=r"embed_dim differs: .*planner\.embed_dim=64"):
+        CoTDiffusionConfig.from_preset("cpu-tiny", **{"planner.embed_dim": 64})
+    with pytest.raises(ValueError, match=r"image_size differs: data\.image_size=64, planner\.image_size=32"):
+        CoTDiffusionConfig.from_preset("cpu-tiny").for_data(64, ("front", "top"), keep={"planner.image_size"})
+    adapted = CoTDiffusionConfig.from_preset("cpu-small").for_data(32, ("front",))
+    assert {adapted.get(p) for p in adapted.AGREEMENT["image_size"]} == {32}
+    assert {adapted.get(p) for p in adapted.AGREEMENT["num_views"]} == {1}
+    assert config_diff(cfg.to_dict(), cfg.with_overrides(**{"low_level.head": "gcbc"}).to_dict()) == [
+        ("low_level.head", "dp", "gcbc")]
+
+
+def test_agents_never_import_tasks():
+    for path in sorted((ROOT / "agents").glob("*.py")):
+        assert not re.search(r"^\s*(from|import)\s+tasks\b", path.read_text(), re.M), path.name
+
+
+# ------------------------------------------------------------------------------------ stages
+@pytest.mark.parametrize("stage, head", [("align", "gcbc"), ("planner", "gcbc"), ("low-level", "gcbc"),
+                                         ("low-level", "dp")])
+def test_each_stage_loss_falls(dataset, batch, stage, head):
+    policy = make_policy(dataset, **{"low_level.head": head})
+    module = policy.set_stage(stage)
+    trainable = {id(p) for p in policy.parameters() if p.requires_grad}
+    assert trainable == {id(p) for p in module.parameters()}  # only the stage's module trains
+    optimizer = make_optimizer(module, policy.cfg.get(f"{STAGE_PART[stage]}.optim"))
+    policy.train()
+    history = []
+    for _ in range(30):
+        torch.manual_seed(0)  # the same noise and timesteps every step: the loss follows the weights
+        loss, info = policy(batch, stage)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        if stage == "planner":
+            policy.update_ema()
+        history.append(loss.item())
+    assert history[-1] < 0.8 * history[0], history
+    if stage == "planner":
+        assert set(info) >= {"loss_forward", "loss_backward"}
+        assert not torch.equal(policy.planner_ema.module.null_token, policy.planner.null_token)
+
+
+def test_planner_stage_leaves_the_alignment_module_alone(dataset, batch):
+    policy = make_policy(dataset)
+    before = {k: v.clone() for k, v in policy.alignment.state_dict().items()}
+    module = policy.set_stage("planner")
+    optimizer = make_optimizer(module, policy.cfg.planner.optim)
+    policy.train()
+    loss, _ = policy(batch, "planner")
+    loss.backward()
+    optimizer.step()
+    assert all(p.grad is None for p in policy.alignment.parameters())
+    assert all(torch.equal(before[k], v) for k, v in policy.alignment.state_dict().items())
+
+
+# ------------------------------------------------------------------------------------ policy
+def test_reset_and_act_give_an_action_then_stop_when_done(dataset):
+    policy = make_policy(dataset)
+    sample = dataset[0]
+    head = policy.alignment.progress_head.net[-1]
+    with torch.no_grad():
+        head.bias[0] = -50.0  # not done
+    policy.reset(sample["prompt"], obs_of(sample, "0"))
+    action = policy.act(obs_of(sample, "prev"))
+    assert isinstance(action, np.ndarray) and action.shape == (6,) and action.dtype == np.float32
+    assert np.isfinite(action).all()
+    subgoal = policy.last_subgoal
+    assert subgoal.dtype == torch.uint8 and subgoal.shape == sample["x_cur"].shape
+    assert 0 <= policy.last_info["done_prob"] < 0.5 and policy.last_info["subgoals"] == 1
+    with torch.no_grad():
+        head.bias[0] = 50.0  # the progress head says the chain is done
+    assert policy.act(obs_of(sample, "cur")) is None and policy.last_info["done"]
+    with pytest.raises(ValueError, match=r"obs\['rgb'\] must be uint8 \(2, 3, 32, 32\)"):
+        policy.act({**obs_of(sample), "rgb": sample["x_cur"][:1]})
+
+
+def test_act_stops_after_max_subgoals_and_repeats_with_the_seed(dataset):
+    policy = make_policy(dataset, **{"inference.max_subgoals": 1})
+    with torch.no_grad():
+        policy.alignment.progress_head.net[-1].bias[0] = -50.0
+    sample = dataset[0]
+    runs = []
+    for _ in range(2):
+        policy.reset(sample["prompt"])  # x_0 = the first observation given to act
+        runs.append((policy.act(obs_of(sample, "0")), policy.last_subgoal.clone()))
+        assert policy.act(obs_of(sample, "cur")) is None
+    assert np.array_equal(runs[0][0], runs[1][0]) and torch.equal(runs[0][1], runs[1][1])
+
+
+def test_save_then_load_gives_identical_outputs(dataset, batch, tmp_path):
+    policy = make_policy(dataset, **{"low_level.head": "dp"})
+    with torch.no_grad():  # weights away from their initialisation, the EMA copy apart from the planner
+        for p in policy.parameters():
+            p.add_(0.01 * torch.randn_like(p))
+        policy.update_ema()
+        policy.alignment.progress_head.net[-1].bias[0] = -50.0
+    path = policy.save_pretrained(tmp_path / "policy")
+    assert {p.name for p in path.iterdir()} == {"config.json", "model.safetensors", "tokenizer", "normalizer.json"}
+    assert json.loads((path / "config.json").read_text()) == json.loads(json.dumps(policy.cfg.to_dict()))
+    weights = load_file(str(path / "model.safetensors"))
+    assert torch.equal(weights["low_level.normalizer.scale"], policy.low_level.normalizer.scale)
+    loaded = CoTDiffusionPolicy.from_pretrained(path)
+    assert loaded.cfg == policy.cfg
+    for stage in ("align", "planner", "low-level"):
+        outs = []
+        for model in (policy.eval(), loaded.eval()):
+            torch.manual_seed(1)
+            with torch.no_grad():
+                outs.append(model(batch, stage)[0])
+        assert torch.equal(outs[0], outs[1]), stage
+    sample = dataset[1]
+    acts = []
+    for model in (policy, loaded):
+        model.reset(sample["prompt"], obs_of(sample, "0"), seed=3)
+        acts.append((model.act(obs_of(sample, "prev")), model.last_subgoal))
+    assert np.array_equal(acts[0][0], acts[1][0]) and torch.equal(acts[0][1], acts[1][1])
+
+
+# ------------------------------------------------------------------------------------ trainer
+def test_resume_gives_the_same_losses_as_an_uninterrupted_run(demos, tmp_path):
+    common = ["--stage", "planner", "--batch-size", 3, "--save-every", 100]
+    with pytest.warns(UserWarning, match="planner on an untrained alignment module"):
+        run_train(demos, tmp_path / "straight", *common, "--steps", 6)
+    with pytest.warns(UserWarning, match="untrained alignment"):
+        run_train(demos, tmp_path / "resumed", *common, "--steps", 3)
+    state = torch.load(tmp_path / "resumed" / "checkpoint" / "training_state.pt", weights_only=False)
+    assert (state["step"], state["epoch"], state["position"]) == (3, 1, 3)  # stopped within an epoch
+    run_train(demos, tmp_path / "resumed", *common, "--steps", 6, "--resume")
+    straight, resumed = losses(tmp_path / "straight", "planner"), losses(tmp_path / "resumed", "planner")
+    assert len(straight) == 6 and resumed == straight
+    a, b = (load_file(str(tmp_path / r / "policy" / "model.safetensors")) for r in ("straight", "resumed"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)  # EMA copy included
+
+
+def test_bad_inputs_give_clear_errors(demos, tmp_path, monkeypatch):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(train.TrainError, match=r"--data .*empty.*no demonstration files"):
+        run_train(tmp_path / "empty", tmp_path / "run0", "--steps", 1)
+    run = tmp_path / "run"
+    run_train(demos, run, "--stage", "low-level", "--steps", 2)
+    with pytest.raises(train.TrainError, match=r"already has a checkpoint.*--resume"):
+        run_train(demos, run, "--stage", "low-level", "--steps", 2)
+    with pytest.raises(train.TrainError, match=r"(?s)does not match.*low_level\.head: checkpoint 'gcbc', requested 'dp'"):
+        run_train(demos, run, "--stage", "low-level", "--steps", 4, "--resume", "--low-level", "dp")
+    with pytest.raises(train.TrainError, match=r"(?s)2 field\(s\) differ.*planner\.layers_per_block.*planner\.p_uncond"):
+        run_train(demos, run, "--stage", "planner", "--steps", 2, "--resume", "--set", "planner.guidance_scale=3.0",
+                  "planner.p_uncond=0.2", "planner.layers_per_block=2")  # the guidance scale may change
+    with pytest.raises(train.TrainError, match=r"invalid config: .*embed_dim differs.*planner\.embed_dim=64"):
+        run_train(demos, tmp_path / "run1", "--steps", 1, "--set", "planner.embed_dim=64")
+
+    def nan_loss(self, batch, stage, generator=None):
+        return self.planner.null_token.sum() * float("nan"), {}
+
+    monkeypatch.setattr(CoTDiffusionPolicy, "forward", nan_loss)
+    with pytest.raises(train.TrainError, match=r"stage align, step 1: the loss is nan"):
+        run_train(demos, tmp_path / "run2", "--stage", "align", "--steps", 2)
+
+
+def test_cli_runs_every_stage_end_to_end(demos, tmp_path, dataset):
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "agents.train", "--data", str(demos), "--out", str(run), "--stage", "all",
+           "--steps", "2", "--batch-size", "2", "--low-level", "dp", "--workers", "1", "--no-progress",
+           "--set", "inference.sampling_steps=2"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert re.search(r"align: 2 steps.*\nplanner: 2 steps.*\nlow-level: 2 steps", proc.stdout), proc.stdout
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [(r["stage"], r["step"]) for r in records] == [(s, i) for s in ("align", "planner", "low-level")
+                                                          for i in (1, 2)]
+    assert list((run / "tensorboard").glob("events.out.tfevents.*")), "no TensorBoard event file"
+    policy = CoTDiffusionPolicy.from_pretrained(run / "policy")
+    assert policy.cfg.low_level.head == "dp" and bool(policy.low_level.normalizer.fitted)
+    sample = dataset[0]
+    policy.reset(sample["prompt"], obs_of(sample, "0"))
+    action = policy.act(obs_of(sample, "prev"))
+    assert action is None or action.shape == (6,)
+    # a second invocation with --resume finds every stage done and trains nothing
+    again = run_train(demos, run, "--stage", "all", "--steps", 2, "--batch-size", 2, "--low-level", "dp",
+                      "--resume", "--set", "inference.sampling_steps=2")
+    assert all(again[s].get("skipped") for s in ("align", "planner", "low-level"))
