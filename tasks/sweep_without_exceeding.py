@@ -860,6 +860,8 @@ class SweepWithoutExceeding(LongHorizonTask):
                 "at_rest": at_rest, "still": still, "off_ws": off_ws}
 
     def evaluate(self):
+        # runs after every control step: the flags are computed as Python bools and the
+        # tensors made once (per-flag tensor ops cost more than the geometry)
         g = self.block_states()
         f = self._zone_flags(g)
         tgt = self._is_target
@@ -868,25 +870,25 @@ class SweepWithoutExceeding(LongHorizonTask):
         st = self.task_state
         k = self.num_to_sweep
         any_q = self.episode.extra["quantifier"] == "any"
-        st["fail_distractor_in_region"] |= as_bool(bool((f["in_region"] & ~tgt).any())).to(self.device)
-        st["fail_crossed_line"] |= as_bool(bool(f["crossed"].any())).to(self.device)
-        st["fail_too_many"] |= as_bool((not any_q) and n_swept > k).to(self.device)
-        st["fail_off_workspace"] |= as_bool(bool(f["off_ws"].any())).to(self.device)
-        st["num_swept"] = torch.tensor([n_swept], dtype=torch.int32, device=self.device)
-        fail = (st["fail_distractor_in_region"] | st["fail_crossed_line"] | st["fail_too_many"]
-                | st["fail_off_workspace"])
+        now = {
+            "fail_distractor_in_region": bool((f["in_region"] & ~tgt).any()),
+            "fail_crossed_line": bool(f["crossed"].any()),
+            "fail_too_many": (not any_q) and n_swept > k,
+            "fail_off_workspace": bool(f["off_ws"].any()),
+        }
+        latched = {}
+        for key, value in now.items():  # failures latch
+            if value:
+                st[key][0] = True
+            latched[key] = bool(st[key][0])
+        st["num_swept"][0] = n_swept
+        fail = any(latched.values())
         enough = n_swept >= 1 if any_q else n_swept == k
         lined = bool((f["lined_up"] | ~(f["in_zone"] & tgt)).all())
-        ok = enough and bool(f["still"].all()) and (lined or self.level != "L3")
-        success = as_bool(ok).to(self.device) & ~fail
-        return {
-            "success": success, "fail": fail.clone(),
-            "fail_distractor_in_region": st["fail_distractor_in_region"].clone(),
-            "fail_crossed_line": st["fail_crossed_line"].clone(),
-            "fail_too_many": st["fail_too_many"].clone(),
-            "fail_off_workspace": st["fail_off_workspace"].clone(),
-            "lined_up": as_bool(lined).to(self.device),
-        }
+        ok = enough and bool(f["still"].all()) and (lined or self.level != "L3") and not fail
+        flags = torch.tensor([[ok, fail, *latched.values(), lined]], dtype=torch.bool, device=self.device)
+        return {"success": flags[:, 0], "fail": flags[:, 1],
+                **{key: flags[:, 2 + i] for i, key in enumerate(latched)}, "lined_up": flags[:, 6]}
 
     # ------------------------------------------------------------------ oracle
     def oracle_action(self) -> dict | None:
