@@ -17,7 +17,9 @@ The run directory:
 
     RUN/config.json         the model's CoTDiffusionConfig (as saved with every checkpoint)
     RUN/metrics.jsonl       one JSON record per step: stage, step, epoch, loss and its terms, lr,
-                            grad_norm, samples_per_s (data wait included), compute_s
+                            grad_norm, samples_per_s (data wait included), compute_s, data_wait_s
+                            (the wait for the DataLoader's next batch), step_s (that wait + compute) and
+                            batch (the step's global batch)
     RUN/tensorboard/        the same scalars, for TensorBoard
     RUN/checkpoint/         the latest checkpoint: a `CoTDiffusionPolicy.save_pretrained` directory
                             + training_state.pt (stage, step, optimiser, LR scheduler, data order)
@@ -427,9 +429,12 @@ def train_stage(accelerator: Accelerator, args, cfg: CoTDiffusionConfig, policy:
                         generator=torch.Generator().manual_seed(stage_seed(args.seed, stage, rank)))
     batches = iter(loader)
     t_last = time.perf_counter()
+    wait_total, step_total, timed_steps = 0.0, 0.0, 0
     while step < total:
+        t_fetch = time.perf_counter()
         batch = next(batches)
         t0 = time.perf_counter()
+        data_wait = t0 - t_fetch
         loss, info = model(batch, stage)
         mean_loss = accelerator.reduce(loss.detach(), "mean").item()
         if not math.isfinite(mean_loss):
@@ -452,11 +457,14 @@ def train_stage(accelerator: Accelerator, args, cfg: CoTDiffusionConfig, policy:
         this_batch = len(batch["index"]) * world
         samples += this_batch
         now = time.perf_counter()
+        step_s = now - t_fetch  # the wait for this batch + its compute (logging and checkpoints not included)
+        wait_total, step_total, timed_steps = wait_total + data_wait, step_total + step_s, timed_steps + 1
         last = {"stage": stage, "step": step, "epoch": epoch, "loss": mean_loss,
                 **{k: v for k, v in info.items() if k != "loss" and isinstance(v, (int, float))},
                 "lr": lr, "grad_norm": None if grad_norm is None else float(grad_norm),
                 # samples_per_s counts the wait for data too; compute_s is the model's share
-                "samples_per_s": this_batch / (now - t_last), "compute_s": now - t0, "time": time.time()}
+                "samples_per_s": this_batch / (now - t_last), "compute_s": now - t0,
+                "data_wait_s": data_wait, "step_s": step_s, "batch": this_batch, "time": time.time()}
         t_last = now
         if step % args.log_every == 0 or step == total:
             log.log(last)
@@ -468,8 +476,14 @@ def train_stage(accelerator: Accelerator, args, cfg: CoTDiffusionConfig, policy:
     bar.close()
     checkpoint(stage_done=True)
     elapsed = time.perf_counter() - t_start
+    wait_fraction = wait_total / step_total if step_total > 0 else None
+    if accelerator.is_main_process and timed_steps:
+        print(f"agents.train: {stage}: data wait {100 * wait_fraction:.1f}% of step time "
+              f"({wait_total / timed_steps:.4f} s of {step_total / timed_steps:.4f} s per step over "
+              f"{timed_steps} steps, {args.workers} DataLoader workers)", file=sys.stderr)
     return {"steps": step, "loss": last.get("loss"), "samples_per_s": samples / elapsed if elapsed else None,
-            "seconds": elapsed}
+            "seconds": elapsed, "data_wait_fraction": wait_fraction,
+            "step_s": step_total / timed_steps if timed_steps else None}
 
 
 def cli(argv=None) -> int:

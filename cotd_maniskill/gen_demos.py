@@ -99,8 +99,7 @@ class StepRecorder(gym.Wrapper):
             state["actors"] = actors
         if arts:
             state["articulations"] = arts
-        for key, value in _task_extras(base).items():
-            state[key] = value
+        state.update(_task_extras(base))
         return state
 
 
@@ -339,8 +338,8 @@ def summarize(out: Path, run: dict | None = None) -> dict:
     for json_path in sorted(out.glob("*.json")):
         if json_path.name == SUMMARY or not json_path.with_suffix(".h5").exists():
             continue
-        info = load_json(json_path)["cotd"]
-        n_ok = len(load_json(json_path)["episodes"])
+        meta = load_json(json_path)
+        info, n_ok = meta["cotd"], len(meta["episodes"])
         key = f"{info['level']}/size-{'default' if info['size'] is None else info['size']}"
         row = by.setdefault(key, {"attempted": 0, "succeeded": 0})
         row["attempted"] += len(info["seeds"])

@@ -52,7 +52,7 @@ from cotd_maniskill.assets.shapes import SWEEP_ASSETS
 from cotd_maniskill.spatula import BLADE_SIZE
 from cotd_maniskill.tabletop_env import ObjectSpec
 from cotd_maniskill.workspace import WORKSPACE
-from tasks.base import AssetSpec, Episode, LongHorizonTask, as_bool, primitive_action
+from tasks.base import AssetSpec, Episode, LongHorizonTask, primitive_action
 
 # ----------------------------------------------------------------------------------------------
 # public constants

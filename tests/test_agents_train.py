@@ -266,6 +266,8 @@ def test_cli_runs_every_stage_end_to_end(demos, tmp_path, dataset):
     records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [(r["stage"], r["step"]) for r in records] == [(s, i) for s in ("align", "planner", "low-level")
                                                           for i in (1, 2)]
+    assert all(r["step_s"] >= r["data_wait_s"] >= 0 for r in records), records
+    assert re.search(r"agents.train: align: data wait [\d.]+% of step time", proc.stderr), proc.stderr[-3000:]
     assert list((run / "tensorboard").glob("events.out.tfevents.*")), "no TensorBoard event file"
     policy = CoTDiffusionPolicy.from_pretrained(run / "policy")
     assert policy.cfg.low_level.head == "dp" and bool(policy.low_level.normalizer.fitted)
