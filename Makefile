@@ -45,10 +45,12 @@ $(STAMP): pyproject.toml | $(VENV)/bin/python
 	@rm -f $(VENV)/.cotd-installed-*
 	@touch $(STAMP)
 
+# The world, then the whole pipeline on its small default (demonstrations -> training -> subgoal
+# quality -> horizon sweep); every step resumes, so a rerun only does what is missing.
 demo: setup
 	$(PY) -m cotd_maniskill.demo
-	$(PY) -m cotd_maniskill.gen_demos
-	$(PY) -m cotd_maniskill.inspect data/demos --out outputs/demo/demos_contact_sheet.png
+	$(PY) -m eval.pipeline --out outputs/pipeline
+	$(PY) -m cotd_maniskill.inspect outputs/pipeline/demos/train --out outputs/pipeline/demos_contact_sheet.png
 
 test: setup
 	$(PY) -m pytest -q

@@ -537,7 +537,9 @@ class InferenceConfig(ConfigBase):
     """The closed loop of `CoTDiffusionPolicy.act`: the planner's sampler (§E.1: DDIM, 50 steps;
     DPM-Solver++ as the faster option) run on the EMA weights (`use_ema`), the guidance scale
     being `planner.guidance_scale`; the loop stops when the progress head's done probability
-    reaches `done_threshold`, or after `max_subgoals` subgoals (None: no limit). `seed` seeds the
+    reaches `done_threshold` (not before `min_subgoals` subgoals were drawn: a chain has at least
+    one step, and in the "... then restore" tasks the first scene equals the last, x_0 = x_K, so
+    done is ambiguous there), or after `max_subgoals` subgoals (None: no limit). `seed` seeds the
     sampling noise at every `reset`."""
 
     part: ClassVar[str] = "inference"
@@ -545,6 +547,7 @@ class InferenceConfig(ConfigBase):
     sampling_steps: int = 50
     use_ema: bool = True
     done_threshold: float = 0.5
+    min_subgoals: int = 1
     max_subgoals: int | None = None
     seed: int = 0
 
@@ -553,8 +556,12 @@ class InferenceConfig(ConfigBase):
         self._positive("sampling_steps")
         if not 0.0 < self.done_threshold <= 1.0:
             self._fail("done_threshold", f"must be in (0, 1], got {self.done_threshold!r}")
+        if self.min_subgoals < 0:
+            self._fail("min_subgoals", f"must be >= 0, got {self.min_subgoals!r}")
         if self.max_subgoals is not None and self.max_subgoals <= 0:
             self._fail("max_subgoals", f"must be > 0 or None, got {self.max_subgoals!r}")
+        if self.max_subgoals is not None and self.min_subgoals > self.max_subgoals:
+            self._fail("min_subgoals", f"must be <= max_subgoals ({self.max_subgoals}), got {self.min_subgoals!r}")
 
 
 #: The parts of the alignment model (`agents.alignment.AlignmentModel`).

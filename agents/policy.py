@@ -57,6 +57,12 @@ from agents.samplers import sample
 STAGES = ("align", "planner", "low-level")
 #: The config part that holds each stage's optimiser (`<part>.optim`).
 STAGE_PART = {"align": "alignment", "planner": "planner", "low-level": "low_level"}
+#: What each stage's `forward` reads of a `KeyframeDataset` sample (`dataset.with_fields(**...)`).
+STAGE_FIELDS = {
+    "align": {"frames": ("x0", "x_prev", "x_cur", "x_next"), "segmentation": True, "prompt": True},
+    "planner": {"frames": ("x0", "x_prev", "x_cur"), "segmentation": True, "prompt": True},
+    "low-level": {"frames": ("x_prev", "x_cur"), "segmentation": False, "prompt": False},
+}
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 TOKENIZER_DIR = "tokenizer"
@@ -208,7 +214,8 @@ class CoTDiffusionPolicy(nn.Module):
         done_prob = torch.sigmoid(done_logit).item()
         self.last_info = {"done_prob": done_prob, "progress": progress.item(), "subgoals": loop["subgoals"]}
         limit = cfg.inference.max_subgoals
-        if done_prob >= cfg.inference.done_threshold or (limit is not None and loop["subgoals"] >= limit):
+        says_done = done_prob >= cfg.inference.done_threshold and loop["subgoals"] >= cfg.inference.min_subgoals
+        if says_done or (limit is not None and loop["subgoals"] >= limit):
             self.last_info["done"] = True
             return None
         planner = self.planner_ema.module if cfg.inference.use_ema else self.planner

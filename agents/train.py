@@ -26,6 +26,7 @@ The run directory:
                             + rng_state_<rank>.pt; written every --save-every steps and at the end
                             of each stage, atomically (a temporary directory renamed)
     RUN/policy/             the trained policy after the last stage (`CoTDiffusionPolicy.from_pretrained`)
+    RUN/data.json           the training data: paths, episode and sample counts, {task: {level: seeds}}
 
 `--resume` continues from RUN/checkpoint: weights, EMA, optimiser, scheduler, RNG and the data
 position are restored, so on CPU a resumed run gives the same losses, bit for bit, as one that
@@ -63,7 +64,7 @@ from tqdm.auto import tqdm
 
 from agents.config import CoTDiffusionConfig, PRESETS, config_diff, parse_overrides
 from agents.planner import make_lr_scheduler, make_optimizer
-from agents.policy import STAGE_PART, STAGES, WEIGHTS_NAME, CoTDiffusionPolicy
+from agents.policy import STAGE_FIELDS, STAGE_PART, STAGES, WEIGHTS_NAME, CoTDiffusionPolicy
 from cotd_maniskill.dataset import KeyframeDataset, collate
 from cotd_maniskill.demo_format import DemoFileError
 
@@ -356,6 +357,7 @@ def main(argv=None) -> dict[str, Any]:
     if accelerator.is_main_process:
         run.mkdir(parents=True, exist_ok=True)
         cfg.save(run / "config.json")
+        write_data_manifest(run, args.data, dataset)
     log = MetricsLog(run, accelerator.is_main_process, (state["stage"], state["step"]) if state else None)
     summary: dict[str, Any] = {"run": str(run)}
     try:
@@ -370,6 +372,25 @@ def main(argv=None) -> dict[str, Any]:
         accelerator.unwrap_model(policy).save_pretrained(run / POLICY_DIR)
     accelerator.wait_for_everyone()
     return summary
+
+
+DATA_MANIFEST = "data.json"
+
+
+def write_data_manifest(run: Path, paths, dataset: KeyframeDataset):
+    """RUN/data.json: the training data (paths, episodes, samples, {task: {level: seeds}}), so
+    that an evaluation can refuse the seeds the model was trained on. A resumed run on other data
+    adds to it: every seed ever trained on stays listed."""
+    path = run / DATA_MANIFEST
+    seeds = dataset.seeds()
+    old = json.loads(path.read_text()) if path.exists() else {}
+    for task, levels in old.get("seeds", {}).items():
+        for level, got in levels.items():
+            merged = set(seeds.setdefault(task, {}).get(level, [])) | set(got)
+            seeds[task][level] = sorted(merged)
+    manifest = {"paths": sorted(set(old.get("paths", [])) | {str(Path(p).resolve()) for p in paths}),
+                "episodes": dataset.num_episodes, "samples": len(dataset), "seeds": seeds}
+    path.write_text(json.dumps(manifest, indent=1) + "\n")
 
 
 def train_stage(accelerator: Accelerator, args, cfg: CoTDiffusionConfig, policy: CoTDiffusionPolicy,
@@ -425,7 +446,8 @@ def train_stage(accelerator: Accelerator, args, cfg: CoTDiffusionConfig, policy:
     sampler = ResumableBatches(n, batch_size, args.seed, stage, epoch, position, rank, world)
     # the loader draws its workers' base seed from its own generator, not from the global RNG that
     # the model's noise uses, so that making it anew on resume changes nothing
-    loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=collate, num_workers=args.workers,
+    # each stage reads only the images it uses (the low-level head: two, no prompt)
+    loader = DataLoader(dataset.with_fields(**STAGE_FIELDS[stage]), batch_sampler=sampler, collate_fn=collate, num_workers=args.workers,
                         generator=torch.Generator().manual_seed(stage_seed(args.seed, stage, rank)))
     batches = iter(loader)
     t_last = time.perf_counter()

@@ -25,6 +25,9 @@ that led from x_{i-1} to x_i. Keys (V views, in `views` order; H = W = the files
     objects          {segmentation id: {name, shape, texture, category, role}}
     task, level, size, seed, file, traj, index
 
+`dataset.with_fields(frames, segmentation, prompt)` gives a copy whose samples hold only some
+of the images (and optionally no segmentations or prompt), for a consumer that needs less.
+
 The dataset keeps only an index (a few numbers per episode) and opens the HDF5 files lazily,
 in each process that reads them (DataLoader workers open their own; a handle is never used
 across a fork), at most `max_open_files` at a time. Files are checked when the dataset is
@@ -35,6 +38,7 @@ only shows when it is read, and raises `DemoFileError` naming the file and the e
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import string
@@ -137,6 +141,9 @@ class KeyframeDataset(Dataset):
 
     def __init__(self, paths, views: Sequence[str] | None = None, residual_threshold: int = RESIDUAL_THRESHOLD,
                  max_open_files: int = 16, cache_episodes: int = 8, check: bool = True):
+        self.frames: tuple[str, ...] = IMAGE_KEYS
+        self.segmentation = True
+        self.prompt = True
         roots = _as_list(paths)
         if not roots:
             raise DemoFileError("KeyframeDataset", "no paths given")
@@ -173,6 +180,31 @@ class KeyframeDataset(Dataset):
         self._ep_seed = np.asarray(ep_seed, dtype=np.int64)
         self._offsets = np.concatenate([[0], np.cumsum(self._ep_k, dtype=np.int64)])
         self._reset_process_state()
+
+    def with_fields(self, frames: Sequence[str] = IMAGE_KEYS, segmentation: bool = True,
+                    prompt: bool = True) -> "KeyframeDataset":
+        """A copy of this dataset (same index, files opened anew) whose samples hold only the
+        images `frames` (a subset of x0, x_prev, x_cur, x_next), their segmentations only with
+        `segmentation`, the residual mask only when both x_prev and x_cur are read, and the
+        prompt only with `prompt`; everything else a sample holds stays. Reading less is what
+        makes a training stage that needs two images not wait for the other two."""
+        unknown = [f for f in frames if f not in IMAGE_KEYS]
+        if unknown or not frames:
+            raise ValueError(f"frames must be a non-empty subset of {list(IMAGE_KEYS)}, got {list(frames)}")
+        other = copy.copy(self)
+        other.frames = tuple(f for f in IMAGE_KEYS if f in frames)
+        other.segmentation, other.prompt = bool(segmentation), bool(prompt)
+        other._reset_process_state()
+        return other
+
+    def seeds(self) -> dict[str, dict[str, list[int]]]:
+        """{task: {level: sorted episode seeds}} of the episodes indexed (e.g. so an evaluation
+        can refuse seeds a model was trained on)."""
+        out: dict[str, dict[str, set]] = {}
+        for e in range(self.num_episodes):
+            info = self.files[self._ep_file[e]]
+            out.setdefault(info.task, {}).setdefault(info.level, set()).add(int(self._ep_seed[e]))
+        return {t: {lv: sorted(s) for lv, s in levels.items()} for t, levels in out.items()}
 
     # ------------------------------------------------------------------ construction
     def _index_file(self, path: Path, check: bool):
@@ -409,32 +441,39 @@ class KeyframeDataset(Dataset):
         try:
             g = self._file(int(self._ep_file[e]))[traj]
             ep = self._episode(e, info.path, traj, g)
-            frames = [0, step - 1, step, min(step + 1, k)]
+            all_frames = dict(zip(IMAGE_KEYS, (0, step - 1, step, min(step + 1, k))))
+            frames = [all_frames[key] for key in self.frames]
             wanted = sorted(set(frames))
             rgb, seg = [], []
             for v in self.views:
                 rgb.append(read_array(info.path, g[f"keyframes/{v}/rgb"], wanted))
-                seg.append(read_array(info.path, g[f"keyframes/{v}/segmentation"], wanted))
+                if self.segmentation:
+                    seg.append(read_array(info.path, g[f"keyframes/{v}/segmentation"], wanted))
         except DemoFileError:
             raise
         except (KeyError, OSError, RuntimeError, ValueError, TypeError) as err:
             raise DemoFileError(info.path, f"cannot read ({type(err).__name__}: {err})", traj) from None
         rgb = _chw(np.stack(rgb, axis=1))  # (F, V, 3, H, W)
-        seg = _seg(np.stack(seg, axis=1))  # (F, V, H, W)
+        seg = _seg(np.stack(seg, axis=1)) if self.segmentation else None  # (F, V, H, W)
         at = {f: wanted.index(f) for f in wanted}
         sample = {}
-        for key, skey, f in zip(IMAGE_KEYS, SEG_KEYS, frames):
+        for key, f in zip(self.frames, frames):
             sample[key] = rgb[at[f]]
-            sample[skey] = seg[at[f]]
-        sample["residual_mask"] = residual_mask(sample["x_prev"], sample["x_cur"], sample["seg_prev"],
-                                                sample["seg_cur"], self.residual_threshold)
+            if seg is not None:
+                sample[SEG_KEYS[IMAGE_KEYS.index(key)]] = seg[at[f]]
+        if seg is not None and "x_prev" in sample and "x_cur" in sample:
+            sample["residual_mask"] = residual_mask(sample["x_prev"], sample["x_cur"], sample["seg_prev"],
+                                                    sample["seg_cur"], self.residual_threshold)
         row = ep["by_step"].get(step)
         if row is None:
             raise DemoFileError(info.path, f"no executed primitive leads to keyframe {step}", traj)
-        # fresh tensors per sample (the cache keeps the compact arrays as stored)
-        assets = {name: {**a, "rgb": _chw(a["rgb"]), "segmentation": _seg(a["segmentation"])}
-                  for name, a in ep["prompt"]["assets"].items()}
-        prompt = {**ep["prompt"], "assets": assets, "segments": list(ep["prompt"]["segments"])}
+        if self.prompt:
+            # fresh tensors per sample (the cache keeps the compact arrays as stored)
+            assets = {name: {**a, "rgb": _chw(a["rgb"]), "segmentation": _seg(a["segmentation"])}
+                      for name, a in ep["prompt"]["assets"].items()}
+            prompt = {**ep["prompt"], "assets": assets, "segments": list(ep["prompt"]["segments"])}
+            sample.update({"prompt_text": prompt["text"], "prompt_segments": prompt["segments"],
+                           "prompt_assets": prompt["assets"], "prompt": prompt})
         sample.update({
             "is_last": torch.tensor(step == k),
             "action": torch.from_numpy(ep["pose"][row].copy()),
@@ -443,10 +482,6 @@ class KeyframeDataset(Dataset):
             "horizon": torch.tensor(k, dtype=torch.int64),
             "control_steps": torch.tensor(int(ep["control_steps"][row]), dtype=torch.int64),
             "attempts": torch.tensor(ep["attempts"].get(step, 1), dtype=torch.int64),
-            "prompt_text": prompt["text"],
-            "prompt_segments": prompt["segments"],
-            "prompt_assets": prompt["assets"],
-            "prompt": prompt,
             "objects": {k: dict(v) for k, v in ep["objects"].items()},
             "task": ep["meta"].get("task", info.task),
             "level": ep["meta"].get("level", info.level),

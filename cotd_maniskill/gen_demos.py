@@ -192,8 +192,7 @@ def write_episode(h5: h5py.File, episode_id: int, env, rollout, setting: Setting
             write_views(pa.create_group(name), asset.images, setting.views)
     else:
         prompt_meta["assets"] = episode.meta()["assets"]
-    objects = {str(i): {**vars(o), "role": episode.roles.get(o.name, "")}
-               for i, o in base.segmentation_map.items()} if hasattr(base, "segmentation_map") else {}
+    objects = {str(i): o for i, o in base.object_table().items()}
     meta = {"task": setting.task, "level": level, "size": size, "seed": rollout.seed, "horizon": rollout.horizon,
             "robot": base.robot_uids, "end_effector": "gripper" if base.robot_uids == "panda" else "spatula",
             "num_keyframes": rollout.num_keyframes, "episode": episode.meta()}

@@ -32,6 +32,24 @@ REST_QPOS = {
     "panda_spatula": np.array([0.0, -0.35, 0.0, -2.2, 0.0, 1.85, np.pi / 4]),
 }
 VIEWS = ("front", "top")
+#: The `top` camera looks straight down from this height (m) above the workspace centre.
+TOP_CAMERA_HEIGHT = 2.0
+
+
+def top_camera_fov(height: int, width: int, workspace=WORKSPACE) -> float:
+    """The `top` camera's vertical field of view (radians) for `height` x `width` px images: the
+    workspace plus a 4 cm margin fills the image."""
+    half_extent = 0.5 * max(workspace.size[0] * width / height, workspace.size[1]) + 0.04
+    return float(2 * np.arctan(half_extent / TOP_CAMERA_HEIGHT))
+
+
+def top_metres_per_pixel(height: int, width: int | None = None, workspace=WORKSPACE, z: float = 0.0) -> float:
+    """Metres per pixel of the `top` camera's image on the horizontal plane at height `z` (the
+    table top by default): the pinhole's extent there, 2 (TOP_CAMERA_HEIGHT - z) tan(fovy / 2),
+    over `height` pixels (pixels are square). An object's top face 3 cm up is 1.5 % larger."""
+    width = height if width is None else width
+    fov = top_camera_fov(height, width, workspace)
+    return float(2 * (TOP_CAMERA_HEIGHT - z) * np.tan(fov / 2) / height)
 
 
 @dataclass(frozen=True)
@@ -133,10 +151,8 @@ class TabletopEnv(BaseEnv):
         h, w = self.camera_hw
         cx, cy = self.workspace.center
         # `top`: far above and narrow, so the view is close to orthographic; image up = +x.
-        top_height = 2.0
-        half_extent = 0.5 * max(self.workspace.size[0] * w / h, self.workspace.size[1]) + 0.04
-        top_fov = 2 * np.arctan(half_extent / top_height)
-        top = sapien_utils.look_at(eye=[cx, cy, top_height], target=[cx, cy, 0.0], up=[1, 0, 0])
+        top_fov = top_camera_fov(h, w, self.workspace)
+        top = sapien_utils.look_at(eye=[cx, cy, TOP_CAMERA_HEIGHT], target=[cx, cy, 0.0], up=[1, 0, 0])
         # `front`: oblique (~45 deg) from the far side of the table, looking back at the robot.
         front = sapien_utils.look_at(eye=[cx + 0.55, cy, 0.55], target=[cx, cy, 0.0])
         return [

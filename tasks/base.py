@@ -166,6 +166,12 @@ class LongHorizonTask(TabletopEnv):
     def objects_with_role(self, role: str) -> list[str]:
         return [n for n, r in self.episode.roles.items() if r == role]
 
+    def object_table(self) -> dict[int, dict]:
+        """{segmentation id: {name, shape, texture, category, role}} of every object in the scene
+        (what demonstrations store as `objects` and what a policy is told about an observation)."""
+        return {int(i): {**vars(o), "role": self.episode.roles.get(o.name, "")}
+                for i, o in self.segmentation_map.items()}
+
     def xy(self, name: str) -> np.ndarray:
         return self.actor(name).pose.p[0, :2].cpu().numpy().astype(np.float64)
 

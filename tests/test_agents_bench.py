@@ -1,16 +1,14 @@
-"""`python -m agents.bench samplers` on a tiny trained policy (cpu-tiny, 2 steps per stage) and
-2 samples of 32 px demonstrations generated here."""
+"""`python -m agents.bench train` on 32 px demonstrations generated here (cpu-tiny, 2 steps per
+stage). The sampler comparison is `eval.subgoal_quality` (tests/test_eval_subgoal_quality.py)."""
 
 from __future__ import annotations
 
 import re
 
 import pytest
-import torch
 
-from agents import bench, train
-from agents.planner import planner_condition
-from agents.policy import CoTDiffusionPolicy
+from agents import bench
+from agents.policy import STAGES
 from cotd_maniskill import gen_demos
 
 
@@ -20,44 +18,32 @@ def _one_thread(one_torch_thread):
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
-    root = tmp_path_factory.mktemp("bench")
-    data = root / "demos"
+def demos(tmp_path_factory):
+    data = tmp_path_factory.mktemp("bench") / "demos"
     gen_demos.main(["--task", "constraints", "--num-episodes", "2", "--obs-res", "32", "--out", str(data)])
-    train.main(["--data", str(data), "--out", str(root / "run"), "--preset", "cpu-tiny", "--stage", "all",
-                "--steps", "2", "--batch-size", "2", "--no-progress"])
-    return data, root / "run" / "policy"
+    return data
 
 
-def test_samplers_table(trained, capsys):
-    data, policy = trained
-    settings = [r[0] for r in bench.SAMPLER_SETTINGS]
-    rows = bench.main(["samplers", "--policy", str(policy), "--data", str(data), "--samples", "2"])
+def test_train_table(demos, tmp_path, capsys):
+    rows = bench.main(["train", "--data", str(demos), "--preset", "cpu-tiny", "--steps", "2", "--workers", "0",
+                       "--batch-size", "2", "--threads", "1", "--out", str(tmp_path / "run")])
     out = capsys.readouterr().out
-    assert [r["setting"] for r in rows] == settings == ["DDIM-50", "DDIM-10", "DPM++-10", "DPM++-20"]
-    assert re.search(r"setting\s+sampler\s+steps\s+s/subgoal\s+MSE vs x_i\s+copy MSE", out), out
+    assert [r["stage"] for r in rows] == list(STAGES)
+    assert re.search(r"stage\s+batch\s+steps\s+step 1 s\s+s/step\s+samples/s\s+wait all\s+wait 2..N\s+target", out), out
     for r in rows:
-        assert r["samples"] == 2 and r["latency_s"] > 0
-        assert 0 <= r["mse"] <= 1 and 0 <= r["copy_mse"] <= 1
-        line = re.search(rf"^{re.escape(r['setting'])}\s+(\S+)\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)$", out, re.M)
-        assert line, out
-        assert line[1] == r["sampler"] and int(line[2]) == r["steps"] and float(line[3]) > 0
-    assert len({r["copy_mse"] for r in rows}) == 1  # the baseline is on the same samples
+        assert r["batch"] == 2 and r["steps"] == 2 and r["first_step_s"] > 0 and r["s_per_step"] > 0
+        assert r["samples_per_s"] > 0 and 0 <= r["data_wait"] <= 1 and 0 <= r["data_wait_steady"] <= 1
+        assert re.search(rf"^{re.escape(r['stage'])}\s+2\s+2\s", out, re.M), out
+    assert (tmp_path / "run" / "metrics.jsonl").exists()  # --out keeps the run
 
 
-def test_bench_condition_is_the_closed_loops(trained):
-    """The condition the bench samples with equals the one `act` builds from the same observations."""
-    data, policy_dir = trained
-    policy = CoTDiffusionPolicy.from_pretrained(policy_dir)
-    s = bench.held_out_samples([str(data)], 1)[0]
-    policy.reset(s["prompt"], bench._obs(s, "0"))
-    o0 = policy._observation(bench._obs(s, "0"))
-    o = policy._observation(bench._obs(s, "prev"))
-    cond, mask = policy.frozen_condition(o0["rgb"], o0["seg"], o["rgb"], o["seg"], o["end_effector"],
-                                         [s["prompt"]], o["object_ids"])
-    loop = policy._loop
-    tokens, tmask = policy._observation_tokens(o)
-    with torch.no_grad():
-        z = policy.alignment.alignment(*loop["obs0"], tokens, tmask, loop["prompt_tokens"], loop["prompt_mask"])
-    ref, ref_mask = planner_condition(loop["prompt_tokens"], loop["prompt_mask"], z)
-    assert torch.allclose(cond, ref, atol=1e-5) and torch.equal(mask, ref_mask)
+def test_train_rejects_nonpositive_steps(demos, capsys):
+    with pytest.raises(SystemExit) as err:
+        bench.main(["train", "--data", str(demos), "--steps", "0"])
+    assert err.value.code == 2 and "--steps must be > 0" in capsys.readouterr().err
+
+
+def test_no_samplers_subcommand(capsys):
+    with pytest.raises(SystemExit):
+        bench.main(["samplers", "--policy", "p", "--data", "d"])
+    assert "invalid choice" in capsys.readouterr().err

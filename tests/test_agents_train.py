@@ -169,6 +169,9 @@ def test_reset_and_act_give_an_action_then_stop_when_done(dataset):
     with torch.no_grad():
         head.bias[0] = 50.0  # the progress head says the chain is done
     assert policy.act(obs_of(sample, "cur")) is None and policy.last_info["done"]
+    policy.reset(sample["prompt"], obs_of(sample, "0"))  # done is not taken before min_subgoals (1)
+    assert policy.act(obs_of(sample, "0")) is not None and policy.last_info["done_prob"] > 0.5
+    assert policy.act(obs_of(sample, "cur")) is None
     with pytest.raises(ValueError, match=r"obs\['rgb'\] must be uint8 \(2, 3, 32, 32\)"):
         policy.act({**obs_of(sample), "rgb": sample["x_cur"][:1]})
 
@@ -269,6 +272,8 @@ def test_cli_runs_every_stage_end_to_end(demos, tmp_path, dataset):
     assert all(r["step_s"] >= r["data_wait_s"] >= 0 for r in records), records
     assert re.search(r"agents.train: align: data wait [\d.]+% of step time", proc.stderr), proc.stderr[-3000:]
     assert list((run / "tensorboard").glob("events.out.tfevents.*")), "no TensorBoard event file"
+    manifest = json.loads((run / "data.json").read_text())
+    assert manifest["seeds"] == KeyframeDataset(demos).seeds() and manifest["samples"] == len(dataset)
     policy = CoTDiffusionPolicy.from_pretrained(run / "policy")
     assert policy.cfg.low_level.head == "dp" and bool(policy.low_level.normalizer.fitted)
     sample = dataset[0]

@@ -131,6 +131,29 @@ def test_action_is_the_stored_primitive(dataset):
         assert (s["task"], s["level"], s["seed"]) == (meta["task"], meta["level"], meta["seed"])
 
 
+def test_with_fields_reads_only_what_is_asked(dataset):
+    full = dataset[3]
+    lean = dataset.with_fields(frames=("x_prev", "x_cur"), segmentation=False, prompt=False)
+    assert len(lean) == len(dataset) and lean.files == dataset.files
+    s = lean[3]
+    assert {"x_prev", "x_cur"} <= set(s) and not {"x0", "x_next", "seg_prev", "residual_mask", "prompt"} & set(s)
+    for key in ("x_prev", "x_cur", "action", "end_effector", "step"):
+        assert torch.equal(s[key], full[key]), key
+    planner = dataset.with_fields(frames=("x0", "x_prev", "x_cur"))
+    p = planner[3]
+    assert "x_next" not in p and torch.equal(p["seg0"], full["seg0"]) and p["prompt"]["text"] == full["prompt"]["text"]
+    assert torch.equal(p["residual_mask"], full["residual_mask"])
+    assert "x_next" in dataset[3]  # the original is unchanged
+    batch = collate([lean[0], lean[1]])
+    assert batch["x_cur"].shape[0] == 2
+    with pytest.raises(ValueError, match="subset of"):
+        dataset.with_fields(frames=("x_later",))
+
+
+def test_seeds_by_task_and_level(dataset):
+    assert dataset.seeds() == {"RearrangeThenRestore-v1": {"train": [0]}, "SweepWithoutExceeding-v1": {"train": [0, 1]}}
+
+
 def test_prompt_segments():
     assert prompt_segments("Sweep {quantifier} {object} into {bounds}.", {"quantifier": "all"}) == [
         ("text", "Sweep all "), ("image", "object"), ("text", " into "), ("image", "bounds"), ("text", ".")]

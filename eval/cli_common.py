@@ -1,0 +1,261 @@
+"""What the evaluation commands (`eval.benchmark`, `eval.horizon_sweep`, `eval.media`) share:
+the policy arguments, the list of policies they name, and the statistics of success.
+
+Policies from the command line (`policy_specs`): every `--run` is a `cotd` policy; each other
+kind named with `--policy` is added once: `oracle-subgoal` (the upper bound: oracle keyframes as
+subgoals, acted on by the FIRST run's learned low-level head, or by the oracle's own primitive
+with `--low-level oracle`, which needs no run), `random` (the lower bound). Several runs form one
+group, "cotd (N runs)", whose success is the mean ± std over the runs (several training seeds).
+
+Statistics (`success_stats`, `aggregate`), per (group, task, level, size):
+
+- one policy: success = mean of the per-episode successes (0/1) over the evaluation episodes;
+  std = their population std (ddof 0), sqrt(p (1 - p)); se = the binomial standard error
+  sqrt(p (1 - p) / n); a 95% Wilson score interval on successes / episodes;
+- several runs: each run's success rate over its episodes; success = the mean of those rates,
+  std = their sample std (ddof 1) and se = std too (the error bar of a plot); the Wilson interval
+  is then on the pooled episodes of all runs;
+- mean primitives (steps used, errored episodes left out), mean oracle horizon, episodes/min per
+  worker = 60 / mean episode wall seconds (the env build of a worker is not counted), errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from agents.config import SAMPLERS
+from eval.policies import LOW_LEVELS, POLICY_KINDS, PolicyError, PolicySpec, image_spec, policy_dir
+from eval.runner import DEFAULT_EVAL_SEED, LEVELS, SeedOverlapError, check_seeds, check_setting
+
+#: z of a two-sided 95% interval.
+Z95 = 1.959963984540054
+
+
+# ---------------------------------------------------------------------------------- argparse
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The module docstring verbatim (it holds the examples)."""
+
+
+def parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
+    return argparse.ArgumentParser(prog=prog, description=doc, formatter_class=HelpFormatter)
+
+
+def add_policy_args(p: argparse.ArgumentParser, default_kinds: Sequence[str]) -> None:
+    """--run, --policy, --low-level, --sampler, --sampling-steps, --camera-size."""
+    g = p.add_argument_group("policies")
+    g.add_argument("--run", action="extend", nargs="+", default=[], metavar="RUN",
+                   help="training run directories (RUN/policy holds the checkpoint); each is a cotd policy, "
+                        "several runs of one config (training seeds) are aggregated as mean ± std over runs; "
+                        "repeat or list several")
+    g.add_argument("--policy", nargs="+", choices=POLICY_KINDS, default=list(default_kinds), metavar="KIND",
+                   help=f"policy kinds {list(POLICY_KINDS)} (default {' '.join(default_kinds)}): cotd = the runs "
+                        f"(always evaluated when given); oracle-subgoal = the upper bound (the first run's "
+                        f"low-level head on oracle subgoals); random = the lower bound")
+    g.add_argument("--low-level", nargs="+", choices=LOW_LEVELS, default=["learned"], metavar="HEAD",
+                   help="low-level of oracle-subgoal: learned (the first run's head) and/or oracle (the "
+                        "oracle's own primitive: a check of the loop, needs no run); default learned")
+    g.add_argument("--sampler", default=None, choices=SAMPLERS, help="override the runs' subgoal sampler")
+    g.add_argument("--sampling-steps", type=int, default=None, help="override the runs' sampling steps")
+    g.add_argument("--camera-size", type=int, default=None,
+                   help="render size of policies without a checkpoint (default: the first run's image size, "
+                        "else 64); checkpointed policies render at their training size")
+
+
+def add_episode_args(p: argparse.ArgumentParser, episodes_default: int | None = 50) -> None:
+    g = p.add_argument_group("episodes")
+    g.add_argument("--episodes", type=int, default=episodes_default, required=episodes_default is None,
+                   help="evaluation episodes per setting: seeds FIRST .. FIRST+N-1"
+                        + ("" if episodes_default is None else f" (default {episodes_default})"))
+    g.add_argument("--seed", type=int, default=DEFAULT_EVAL_SEED,
+                   help=f"FIRST evaluation seed (default {DEFAULT_EVAL_SEED}; must be disjoint from the runs' "
+                        f"training seeds)")
+    g.add_argument("--workers", type=int, default=1, help="worker processes, one env and agent each (default 1)")
+    g.add_argument("--out", type=Path, required=True,
+                   help="output directory (DIR/episodes.jsonl: a rerun resumes where it stopped)")
+    g.add_argument("--no-progress", action="store_true", help="no tqdm progress bars")
+
+
+# ---------------------------------------------------------------------------------- policies
+@dataclass(frozen=True)
+class Policy:
+    """A policy to evaluate and the group its results are reported under."""
+
+    spec: PolicySpec
+    group: str
+
+    @property
+    def label(self) -> str:
+        return self.spec.label
+
+
+def make_spec(**kwargs) -> PolicySpec:
+    """`PolicySpec(**kwargs)`, its error completed with the command-line fix."""
+    try:
+        return PolicySpec(**kwargs)
+    except PolicyError as err:
+        if kwargs.get("kind") == "oracle-subgoal" and not kwargs.get("run"):
+            raise PolicyError(f"{err}: --policy oracle-subgoal with --low-level learned uses the first --run's "
+                              f"low-level head; give a --run, or --low-level oracle (no run needed)") from None
+        raise
+
+
+def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence[str] = ("learned",),
+                 sampler: str | None = None, sampling_steps: int | None = None) -> list[Policy]:
+    """The policies named on a command line (see the module docstring). A run without a
+    checkpoint raises `PolicyError` (from `policy_dir`), before anything runs."""
+    runs = [str(r) for r in runs]
+    for run in runs:
+        policy_dir(run)
+    kinds = list(dict.fromkeys(kinds))
+    if len(set(Path(r).name for r in runs)) != len(runs):
+        raise PolicyError(f"runs must have distinct directory names (their labels): {runs}")
+    out: list[Policy] = []
+    cotd = [make_spec(kind="cotd", run=r, sampler=sampler, sampling_steps=sampling_steps) for r in runs]
+    group = f"cotd ({len(cotd)} runs)" if len(cotd) > 1 else None
+    out += [Policy(s, group or s.label) for s in cotd]
+    if "oracle-subgoal" in kinds:
+        for low in dict.fromkeys(low_levels):
+            s = make_spec(kind="oracle-subgoal", run=runs[0] if runs and low == "learned" else None, low_level=low)
+            out.append(Policy(s, s.label))
+    if "random" in kinds:
+        s = make_spec(kind="random")
+        out.append(Policy(s, s.label))
+    if not out:
+        raise PolicyError("no policy to evaluate: give --run RUN (cotd) and/or --policy oracle-subgoal / random")
+    return out
+
+
+def camera_size_for(spec: PolicySpec, policies: Sequence[Policy], camera_size: int | None) -> int | None:
+    """The camera size to evaluate `spec` at: its checkpoint's (None lets the runner read it), or
+    `camera_size`, or the first checkpointed policy's image size (so baselines see the same
+    images), or None (the runner's 64)."""
+    if spec.run:
+        return camera_size
+    if camera_size is not None:
+        return camera_size
+    for p in policies:
+        if p.spec.run:
+            return image_spec(p.spec)[0]
+    return None
+
+
+def check_all(policies: Sequence[Policy], settings: Iterable[tuple[str, str, int | None]],
+              seeds: Sequence[int]) -> list[tuple[str, str, int | None]]:
+    """Every (task, level, size) validated (clear errors) and every run's seeds checked held
+    out, before any episode runs; returns the settings with canonical task ids."""
+    checked = [check_setting(t, lv, s) for t, lv, s in settings]
+    for p in policies:
+        for task in dict.fromkeys(t for t, _, _ in checked):
+            check_seeds(p.spec, task, seeds)
+    return checked
+
+
+def run_cli(main: Callable[[Sequence[str] | None], Any], argv: Sequence[str] | None = None) -> int:
+    """`main(argv)` as a command: a bad task, level, size, run or seed prints `error: ...` (exit 2)."""
+    try:
+        main(argv)
+    except (PolicyError, SeedOverlapError, ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+# ---------------------------------------------------------------------------------- statistics
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion (nan, nan for n = 0)."""
+    if n <= 0:
+        return float("nan"), float("nan")
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    lo = 0.0 if successes == 0 else max(0.0, centre - half)  # exact at the ends (no rounding residue)
+    hi = 1.0 if successes == n else min(1.0, centre + half)
+    return lo, hi
+
+
+def success_stats(successes: Sequence[bool | int]) -> dict[str, Any]:
+    """Mean, population std, binomial standard error and 95% Wilson interval of 0/1 outcomes."""
+    x = np.asarray([float(bool(s)) for s in successes])
+    n, k = len(x), int(x.sum())
+    if n == 0:
+        nan = float("nan")
+        return {"episodes": 0, "successes": 0, "success": nan, "std": nan, "se": nan, "wilson_low": nan,
+                "wilson_high": nan}
+    p = k / n
+    lo, hi = wilson_interval(k, n)
+    return {"episodes": n, "successes": k, "success": p, "std": float(x.std()), "se": math.sqrt(p * (1 - p) / n),
+            "wilson_low": lo, "wilson_high": hi}
+
+
+def _mean(values: Iterable[Any]) -> float:
+    v = [float(x) for x in values if x is not None]
+    return float(np.mean(v)) if v else float("nan")
+
+
+def aggregate(records: Sequence[Mapping[str, Any]], groups: Mapping[str, str] | None = None,
+              kinds: Mapping[str, str] | None = None) -> list[dict[str, Any]]:
+    """One row per (group, task, level, size) of episode records (see the module docstring).
+
+    groups: {policy label: group name}; a label not in it is its own group. A group of several
+    labels (runs) is reported as mean ± std over the labels' success rates.
+    kinds: {group: policy kind}, copied into the rows."""
+    groups = dict(groups or {})
+    by: dict[tuple, dict[str, list]] = defaultdict(lambda: defaultdict(list))
+    for r in records:
+        g = groups.get(r["policy"], r["policy"])
+        by[(g, r["task"], r["level"], r["size"])][r["policy"]].append(r)
+    rows = []
+    for (g, task, level, size), per_label in by.items():
+        recs = [r for rs in per_label.values() for r in rs]
+        pooled = success_stats([r["success"] for r in recs])
+        row: dict[str, Any] = {"policy": g, "kind": (kinds or {}).get(g), "runs": len(per_label),
+                               "labels": sorted(per_label), "task": task, "level": level, "size": size}
+        if len(per_label) == 1:
+            row.update(pooled, std_over="episodes")
+        else:
+            rates = {lab: success_stats([r["success"] for r in rs])["success"] for lab, rs in per_label.items()}
+            v = np.asarray(list(rates.values()))
+            std = float(v.std(ddof=1))
+            row.update(pooled, success=float(v.mean()), std=std, se=std, std_over="runs",
+                       per_run={k: rates[k] for k in sorted(rates)})
+        secs = [r["seconds"] for r in recs if r.get("seconds") is not None]
+        row.update(mean_primitives=_mean(r.get("primitives") for r in recs),
+                   mean_horizon=_mean(r.get("horizon") for r in recs),
+                   episodes_per_min_per_worker=60.0 / float(np.mean(secs)) if secs and np.mean(secs) > 0
+                   else float("nan"),
+                   errors=sum(r.get("error") is not None for r in recs))
+        rows.append(row)
+    return rows
+
+
+def json_safe(x: Any) -> Any:
+    """`x` with NaN and infinite floats as None (strict JSON) and paths / numpy scalars as plain values."""
+    if isinstance(x, dict):
+        return {str(k): json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+def fmt_pct(x: float, digits: int = 1) -> str:
+    return "n/a" if x is None or not np.isfinite(x) else f"{100 * x:.{digits}f}"
+
+
+__all__ = ["Z95", "HelpFormatter", "parser", "add_policy_args", "add_episode_args", "Policy", "policy_specs",
+           "make_spec", "camera_size_for", "check_all", "run_cli", "wilson_interval", "success_stats", "aggregate", "json_safe",
+           "fmt_pct", "LEVELS"]

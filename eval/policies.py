@@ -1,0 +1,241 @@
+"""The policies the closed-loop runner evaluates, all behind one small interface:
+
+    agent.reset(env, seed)      # a new episode (the env has just been reset)
+    agent.act(env) -> dict | None   # the next primitive action, or None: "the chain is done"
+    agent.last_subgoal          # uint8 (V, 3, H, W) subgoal image the action aims at, or None
+    agent.subgoals              # subgoal images generated this episode
+
+`env` is the task env behind `PrimitiveActionWrapper` (`tasks.oracle.make_task_env`); an agent
+reads only what a real robot would have (the rendered views, the prompt) except the oracle
+parts, which read the privileged task state by design.
+
+Kinds (`PolicySpec.kind`):
+
+- `cotd`: a trained CoTDiffusion run (`RUN` or `RUN/policy`): the planner draws the next subgoal
+  from the current observation, the low-level head acts towards it, the progress head stops the
+  chain (`agents.policy.CoTDiffusionPolicy.act`).
+- `oracle-subgoal`: the upper bound of a low-level head. The subgoal is the oracle's next
+  keyframe: the task's oracle primitive executed in a twin env set to the same state, rendered
+  there (the evaluated env is not touched). With `low_level="learned"` the run's low-level head
+  maps (observation, subgoal) to the action; with `low_level="oracle"` the oracle's own
+  primitive is executed (a check of the loop itself: it must solve what the oracle solves).
+- `random`: a uniformly random primitive in the workspace (positions and yaws), never done:
+  the lower bound.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from eval.interface import observe, prompt_sample, to_primitive
+
+POLICY_KINDS = ("cotd", "oracle-subgoal", "random")
+LOW_LEVELS = ("learned", "oracle")
+
+
+class PolicyError(ValueError):
+    """A policy that cannot be built (bad kind, no checkpoint, ...)."""
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """A picklable description of a policy; each worker builds its own (`make_agent`).
+
+    run: a training run directory (RUN, with RUN/policy) or a policy directory itself.
+    sampler / sampling_steps / guidance_scale: override the checkpoint's inference settings.
+    name: the label in tables and plots (default: derived from kind and run)."""
+
+    kind: str
+    run: str | None = None
+    low_level: str = "learned"
+    sampler: str | None = None
+    sampling_steps: int | None = None
+    guidance_scale: float | None = None
+    device: str = "cpu"
+    name: str | None = None
+
+    def __post_init__(self):
+        if self.kind not in POLICY_KINDS:
+            raise PolicyError(f"unknown policy kind {self.kind!r}; valid: {list(POLICY_KINDS)}")
+        if self.low_level not in LOW_LEVELS:
+            raise PolicyError(f"unknown low_level {self.low_level!r}; valid: {list(LOW_LEVELS)}")
+        needs_run = self.kind == "cotd" or (self.kind == "oracle-subgoal" and self.low_level == "learned")
+        if needs_run and not self.run:
+            raise PolicyError(f"policy {self.kind!r} (low_level {self.low_level!r}) needs a run directory")
+        if self.run:
+            policy_dir(self.run)  # fails early, in the parent process, with the reason
+
+    @property
+    def label(self) -> str:
+        if self.name:
+            return self.name
+        if self.kind == "random":
+            return "random"
+        if self.kind == "oracle-subgoal":
+            return "oracle-subgoal+oracle" if self.low_level == "oracle" else f"oracle-subgoal+{Path(self.run).name}"
+        return f"cotd:{Path(self.run).name}"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "label": self.label}
+
+
+def policy_dir(run: str | Path) -> Path:
+    """RUN/policy (or RUN itself when it is a policy directory); a clear error otherwise."""
+    run = Path(run)
+    for candidate in (run / "policy", run):
+        if (candidate / "config.json").is_file() and (candidate / "model.safetensors").is_file():
+            return candidate
+    if not run.exists():
+        raise PolicyError(f"{run}: no such run directory")
+    raise PolicyError(f"{run}: no trained policy here (expected {run}/policy/ with config.json and "
+                      f"model.safetensors, as agents.train writes at the end of a run)")
+
+
+def training_seeds(run: str | Path) -> dict[str, dict[str, list[int]]] | None:
+    """{task: {level: seeds}} a run was trained on (RUN/data.json), or None if it has no record."""
+    run = Path(run)
+    for candidate in (run / "data.json", run.parent / "data.json"):
+        if candidate.is_file():
+            return json.loads(candidate.read_text())["seeds"]
+    return None
+
+
+def load_cotd_policy(spec: PolicySpec):
+    from agents.policy import CoTDiffusionPolicy
+
+    policy = CoTDiffusionPolicy.from_pretrained(policy_dir(spec.run), device=spec.device)
+    overrides = {}
+    if spec.sampler is not None:
+        overrides["inference.sampler"] = spec.sampler
+    if spec.sampling_steps is not None:
+        overrides["inference.sampling_steps"] = spec.sampling_steps
+    if spec.guidance_scale is not None:
+        overrides["planner.guidance_scale"] = spec.guidance_scale
+    if overrides:
+        policy.cfg = policy.cfg.with_overrides(**overrides)
+    policy.eval()
+    return policy
+
+
+def make_agent(spec: PolicySpec, make_env) -> "Agent":
+    """Build the agent of `spec`. `make_env()` builds a fresh task env like the evaluated one
+    (the oracle-subgoal agent's twin)."""
+    if spec.kind == "random":
+        return RandomAgent()
+    policy = load_cotd_policy(spec) if spec.run else None
+    if spec.kind == "cotd":
+        return CoTDiffusionAgent(policy)
+    return OracleSubgoalAgent(make_env(), policy if spec.low_level == "learned" else None)
+
+
+def image_spec(spec: PolicySpec) -> tuple[int | None, tuple[str, ...]]:
+    """(image size, views) the policy needs, from its checkpoint's config (None: any)."""
+    if not spec.run:
+        return None, ("front", "top")
+    cfg = json.loads((policy_dir(spec.run) / "config.json").read_text())
+    return int(cfg["data"]["image_size"]), tuple(cfg["data"]["views"])
+
+
+class Agent:
+    """Base class: see the module docstring."""
+
+    views: tuple[str, ...] = ("front", "top")
+
+    def __init__(self):
+        self.last_subgoal: torch.Tensor | None = None
+        self.subgoals: list[torch.Tensor] = []
+        self.last_info: dict[str, Any] = {}
+
+    def reset(self, env, seed: int) -> None:
+        self.last_subgoal, self.subgoals, self.last_info = None, [], {}
+
+    def act(self, env) -> dict | None:
+        raise NotImplementedError
+
+
+class RandomAgent(Agent):
+    """A uniformly random primitive in the workspace; never says done."""
+
+    def reset(self, env, seed: int) -> None:
+        super().reset(env, seed)
+        self.rng = np.random.default_rng([int(seed), 7])
+        ws = env.unwrapped.workspace
+        self.low, self.high = np.asarray(ws.low, dtype=np.float64), np.asarray(ws.high, dtype=np.float64)
+
+    def act(self, env) -> dict:
+        p0, p1 = (self.rng.uniform(self.low, self.high) for _ in range(2))
+        y0, y1 = self.rng.uniform(-np.pi, np.pi, size=2)
+        return to_primitive([p0[0], p0[1], y0, p1[0], p1[1], y1])
+
+
+class CoTDiffusionAgent(Agent):
+    """A trained CoTDiffusionPolicy in the closed loop (see `agents.policy.CoTDiffusionPolicy.act`)."""
+
+    def __init__(self, policy):
+        super().__init__()
+        self.policy = policy
+        self.views = tuple(policy.cfg.data.views)
+
+    def reset(self, env, seed: int) -> None:
+        super().reset(env, seed)
+        base = env.unwrapped
+        self.policy.reset(prompt_sample(base, self.views), observe(base, self.views), seed=seed)
+
+    def act(self, env) -> dict | None:
+        action = self.policy.act(observe(env.unwrapped, self.views))
+        self.last_info = dict(self.policy.last_info)
+        if action is None:
+            return None
+        self.last_subgoal = self.policy.last_subgoal.cpu()
+        self.subgoals.append(self.last_subgoal)
+        return to_primitive(action)
+
+
+class OracleSubgoalAgent(Agent):
+    """The oracle's next keyframe as the subgoal; the learned low-level head (or the oracle's
+    own primitive, `low_level=None`) acts towards it. The keyframe is made in `twin`, an env of
+    the same task, level and size, reset with the same seed and set to the evaluated env's state."""
+
+    def __init__(self, twin, low_level_policy=None):
+        super().__init__()
+        self.twin = twin
+        self.policy = low_level_policy
+        if low_level_policy is not None:
+            self.views = tuple(low_level_policy.cfg.data.views)
+
+    def reset(self, env, seed: int) -> None:
+        super().reset(env, seed)
+        self.twin.reset(seed=seed)
+        self.generator = torch.Generator().manual_seed(int(seed))
+
+    def act(self, env) -> dict | None:
+        base = env.unwrapped
+        oracle = base.oracle_action()
+        self.last_info = {"oracle_done": oracle is None}
+        if oracle is None:
+            return None
+        twin = self.twin.unwrapped
+        twin.set_state_dict(base.get_state_dict())
+        _, _, _, _, info = self.twin.step(oracle)
+        self.last_info["oracle_primitive"] = info["primitive"]
+        self.last_subgoal = observe(twin, self.views)["rgb"]
+        self.subgoals.append(self.last_subgoal)
+        if self.policy is None:
+            return oracle
+        obs = observe(base, self.views)
+        device = self.policy.device
+        ee = torch.tensor([obs["end_effector"]], device=device)
+        with torch.no_grad():
+            action = self.policy.low_level.act(obs["rgb"][None].to(device), self.last_subgoal[None].to(device), ee,
+                                               generator=self.generator)
+        return to_primitive(action[0].float().cpu().numpy())
+
+
+__all__ = ["POLICY_KINDS", "LOW_LEVELS", "PolicyError", "PolicySpec", "policy_dir", "training_seeds",
+           "make_agent", "image_spec", "Agent", "RandomAgent", "CoTDiffusionAgent", "OracleSubgoalAgent"]
