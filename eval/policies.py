@@ -212,7 +212,8 @@ class OracleSubgoalAgent(Agent):
     def reset(self, env, seed: int) -> None:
         super().reset(env, seed)
         self.twin.reset(seed=seed)
-        self.generator = torch.Generator().manual_seed(int(seed))
+        device = self.policy.device if self.policy is not None else "cpu"
+        self.generator = torch.Generator(device=device).manual_seed(int(seed))
 
     def act(self, env) -> dict | None:
         base = env.unwrapped
