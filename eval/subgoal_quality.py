@@ -2,7 +2,7 @@
 
     python -m eval.subgoal_quality --policy runs/small/policy --data data/heldout --samples 32 \\
         --samplers ddim:50 ddim:10 dpm++:10 dpm++:20 --out outputs/subgoal_quality \\
-        [--fid-weights inception_v3.pth] [--clip clip-vit-base-patch32/] [--seed 0] [--threads 1] [--device cpu]
+        [--fid-weights inception_v3.pth] [--clip clip-vit-base-patch32/] [--seed 0] [--threads N] [--device cpu]
 
 What is measured, exactly:
 
@@ -497,7 +497,9 @@ def main(argv=None) -> list[dict[str, Any]]:
     parser.add_argument("--fid-weights", type=Path, default=None, help="a local torchvision Inception-v3 state dict")
     parser.add_argument("--clip", type=Path, default=None, help="a local transformers CLIP directory")
     parser.add_argument("--seed", type=int, default=None, help="noise seed base (default: the policy's inference.seed)")
-    parser.add_argument("--threads", type=_positive, default=None, help="torch threads (default: torch's)")
+    parser.add_argument("--threads", type=_positive, default=None,
+                        help="torch threads (default: 1 on CPU, where more threads measured ~25x slower per "
+                             "subgoal on a busy 2-core machine; torch's on a GPU)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
     args = parser.parse_args(argv)
@@ -506,6 +508,8 @@ def main(argv=None) -> list[dict[str, Any]]:
                      "environment; install the torchvision build that matches torch, or leave out --fid-weights")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
+    elif str(args.device).startswith("cpu"):
+        torch.set_num_threads(1)
     try:
         setup = prepare(args.policy, args.data, args.samples, args.samplers, args.seed, args.device,
                         args.fid_weights, args.clip)
