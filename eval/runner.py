@@ -262,9 +262,16 @@ def run_episodes(spec: PolicySpec, task: str, level: str, size: int | None, seed
 
     try:
         if workers <= 1 or len(todo) <= 1:
-            for s in todo:
-                finish(_episode_job(spec, setting, s))
-            _close_worker()
+            import torch
+
+            before = torch.get_num_threads()
+            torch.set_num_threads(threads)  # as in a worker: one thread is the fast setting on a busy CPU
+            try:
+                for s in todo:
+                    finish(_episode_job(spec, setting, s))
+            finally:
+                _close_worker()
+                torch.set_num_threads(before)
         else:
             ctx = mp.get_context("spawn")
             with ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, initializer=_init_worker,
