@@ -33,9 +33,11 @@ What is measured, exactly:
   pixel set differs and gained pixels (an object merely covered by another, e.g. a block put
   on it, only loses pixels and does not count). The oracle's placement of such an object = the
   centroid of its pixels in x_i's segmentation; the generated placement = the centroid of the
-  top-view pixels where the subgoal differs from x_{i-1} (some rgb channel by more than
-  `data.residual_threshold`, the dataset's residual rule) outside the object's mask in x_{i-1}'s
-  segmentation; if no such pixel changed, the subgoal did not move the object and its placement
+  region that appeared in the subgoal: of the top-view pixels where the subgoal differs from
+  x_{i-1} (some rgb channel by more than `data.residual_threshold`, the dataset's residual rule)
+  outside the object's mask in x_{i-1}'s segmentation, the 4-connected component with the largest
+  total change (so that a sampler's scattered noise pixels do not pull the centroid towards the
+  image centre); if no such pixel changed, the subgoal did not move the object and its placement
   is its old centroid (so the copy baseline scores the true displacement). Error = the distance
   between the two, in pixels and in metres (x `top_metres_per_pixel` of
   `cotd_maniskill.tabletop_env`, the table plane; the top camera is near-orthographic), averaged
@@ -202,18 +204,34 @@ def moved_objects(seg_prev: torch.Tensor, seg_cur: torch.Tensor, object_ids) -> 
     return out
 
 
+def appeared_region(x_prev: torch.Tensor, subgoal: torch.Tensor, seg_prev: torch.Tensor, exclude: torch.Tensor,
+                    threshold: int) -> torch.Tensor:
+    """Where something appeared in `subgoal`: of the pixels that differ from `x_prev` (rgb change
+    > `threshold`) outside `exclude`, the 4-connected component with the largest total change
+    (an (H, W) mask, all False if nothing changed). Taking one component keeps a sampler's
+    scattered noise pixels (each changed, but isolated) from pulling the estimate to the image
+    centre."""
+    from scipy import ndimage
+
+    changed = residual_mask(x_prev, subgoal, seg_prev, seg_prev, threshold) & ~exclude
+    if not changed.any():
+        return changed
+    labels, n = ndimage.label(changed.cpu().numpy())
+    amount = (subgoal.int() - x_prev.int()).abs().amax(0).cpu().numpy()
+    mass = ndimage.sum_labels(amount, labels, index=np.arange(1, n + 1))
+    return torch.from_numpy(labels == 1 + int(np.argmax(mass))).to(changed.device)
+
+
 def placement_errors(x_prev: torch.Tensor, subgoal: torch.Tensor, seg_prev: torch.Tensor, seg_cur: torch.Tensor,
                      moved: Sequence[int], threshold: int) -> list[float]:
     """Pixel distance, per moved object, between its centroid in `seg_cur` and its placement in
-    `subgoal`: the centroid of the pixels where the subgoal differs from `x_prev` (rgb change >
-    `threshold`) outside the object's mask in `seg_prev` (its old centroid if there are none).
-    One view: rgb (3, H, W) uint8, segmentations (H, W)."""
-    changed = residual_mask(x_prev, subgoal, seg_prev, seg_prev, threshold)
+    `subgoal`: the centroid of `appeared_region` outside the object's mask in `seg_prev` (its old
+    centroid if nothing appeared). One view: rgb (3, H, W) uint8, segmentations (H, W)."""
     errors = []
     for oid in moved:
         old = seg_prev == oid
         truth = centroid(seg_cur == oid)
-        placed = centroid(changed & ~old)
+        placed = centroid(appeared_region(x_prev, subgoal, seg_prev, old, threshold))
         if placed is None:
             placed = centroid(old)
         errors.append(float(torch.linalg.vector_norm(placed - truth)))

@@ -130,6 +130,22 @@ def test_placement_error_copy_vs_truth(shift, expected):
     assert copy[0] * top_metres_per_pixel(32) == pytest.approx(expected * top_metres_per_pixel(32))
 
 
+def test_placement_ignores_scattered_noise():
+    """A subgoal with the object in the right place plus isolated noise pixels far from it scores
+    ~0; taking the centroid of every changed pixel would put it in the middle of the noise."""
+    x_prev, seg_prev = _scene((4, 4))
+    x_cur, seg_cur = _scene((4, 14))
+    noisy = x_cur.clone()
+    for r in range(18, 32, 3):
+        for c in range(0, 32, 3):
+            noisy[:, r, c] = 255  # isolated pixels, none touching another
+    (err,) = sq.placement_errors(x_prev, noisy, seg_prev, seg_cur, [5], threshold=8)
+    assert err == pytest.approx(0.0, abs=1e-9)
+    changed = (noisy.int() - x_prev.int()).abs().amax(0) > 8
+    naive = sq.centroid(changed & (seg_prev != 5))
+    assert float(torch.linalg.vector_norm(naive - sq.centroid(seg_cur == 5))) > 5
+
+
 def test_covered_object_is_not_moved():
     """A block put on another (which only loses pixels) moves; the one under it does not."""
     x_prev, seg_prev = _scene((4, 4))
