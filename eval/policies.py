@@ -25,6 +25,7 @@ Kinds (`PolicySpec.kind`):
 
 from __future__ import annotations
 
+import abc
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -142,7 +143,7 @@ def image_spec(spec: PolicySpec) -> tuple[int | None, tuple[str, ...]]:
     return int(cfg["data"]["image_size"]), tuple(cfg["data"]["views"])
 
 
-class Agent:
+class Agent(abc.ABC):
     """Base class: see the module docstring."""
 
     views: tuple[str, ...] = ("front", "top")
@@ -155,8 +156,9 @@ class Agent:
     def reset(self, env, seed: int) -> None:
         self.last_subgoal, self.subgoals, self.last_info = None, [], {}
 
+    @abc.abstractmethod
     def act(self, env) -> dict | None:
-        raise NotImplementedError
+        """The next primitive action dict, or None when the chain is done."""
 
 
 class RandomAgent(Agent):

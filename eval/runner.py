@@ -184,20 +184,14 @@ def _episode_job(spec: PolicySpec, setting: EvalSetting, seed: int) -> dict[str,
 
 
 def _close_worker():
-    for key in ("env",):
-        env = _WORKER.get(key)
+    """Close this process's env and the agent's twin env (if any)."""
+    agent = _WORKER.get("agent")
+    for env in (_WORKER.get("env"), getattr(agent, "twin", None)):
         if env is not None:
             try:
                 env.close()
-            except Exception:
+            except Exception:  # closing a broken env must not hide the episode's own error
                 pass
-    agent = _WORKER.get("agent")
-    twin = getattr(agent, "twin", None)
-    if twin is not None:
-        try:
-            twin.close()
-        except Exception:
-            pass
     _WORKER.clear()
 
 
