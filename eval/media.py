@@ -44,14 +44,15 @@ GREEN, RED, BLACK, WHITE = (20, 130, 40), (190, 30, 30), (0, 0, 0), (255, 255, 2
 PAD = 6
 
 
-def _font(size: int = 12):
+def label_font(size: int = 12):
+    """PIL's default font at `size` (the bitmap font where Pillow cannot size it)."""
     try:
         return ImageFont.load_default(size=size)
     except TypeError:  # Pillow without FreeType sizes
         return ImageFont.load_default()
 
 
-def _tile(rgb: torch.Tensor | np.ndarray, side: int) -> Image.Image:
+def view_tile(rgb: torch.Tensor | np.ndarray, side: int) -> Image.Image:
     """One (3, H, W) uint8 view as a PIL image, upscaled (nearest) to `side` px."""
     a = rgb.numpy() if isinstance(rgb, torch.Tensor) else np.asarray(rgb)
     img = Image.fromarray(np.ascontiguousarray(a.transpose(1, 2, 0)).astype(np.uint8))
@@ -60,13 +61,13 @@ def _tile(rgb: torch.Tensor | np.ndarray, side: int) -> Image.Image:
 
 def _blank(side: int, text: str) -> Image.Image:
     img = Image.new("RGB", (side, side), (235, 235, 235))
-    ImageDraw.Draw(img).text((side // 2, side // 2), text, fill=(120, 120, 120), font=_font(11), anchor="mm")
+    ImageDraw.Draw(img).text((side // 2, side // 2), text, fill=(120, 120, 120), font=label_font(11), anchor="mm")
     return img
 
 
 def _views_strip(rgb, side: int, n_views: int, empty: str = "no subgoal") -> Image.Image:
     """The V views side by side (a grey placeholder when `rgb` is None)."""
-    tiles = [_blank(side, empty)] * n_views if rgb is None else [_tile(v, side) for v in rgb]
+    tiles = [_blank(side, empty)] * n_views if rgb is None else [view_tile(v, side) for v in rgb]
     strip = Image.new("RGB", (n_views * side + (n_views - 1) * 2, side), WHITE)
     for i, t in enumerate(tiles):
         strip.paste(t, (i * (side + 2), 0))
@@ -141,7 +142,7 @@ def contact_sheet(ep: dict[str, Any], side: int | None = None) -> Image.Image:
     rec, frames, views, prompt = ep["record"], ep["frames"], ep["views"], ep["prompt"]
     nv = len(views)
     side = side or max(128, int(frames[0]["obs"].shape[-1]))
-    font, small, big = _font(13), _font(11), _font(15)
+    font, small, big = label_font(13), label_font(11), label_font(15)
     strip_w = nv * side + (nv - 1) * 2
     label_w, gap, cap_w = 150, 24, 230
     width = max(label_w + 2 * strip_w + gap + cap_w + 2 * PAD, 900)
@@ -200,7 +201,7 @@ def gif_frames(ep: dict[str, Any], side: int | None = None) -> list[Image.Image]
     """One image per recorded frame: observation | subgoal (views stacked), captioned."""
     frames, nv = ep["frames"], len(ep["views"])
     side = side or max(128, int(frames[0]["obs"].shape[-1]))
-    font = _font(12)
+    font = label_font(12)
     cap_h = 2 * (font.getbbox("Ag")[3] + 3) + 4
     col_h = nv * side + (nv - 1) * 2
     out = []
@@ -214,9 +215,9 @@ def gif_frames(ep: dict[str, Any], side: int | None = None) -> list[Image.Image]
         colour = (GREEN if ok else RED) if final else BLACK
         _draw_lines(d, (4, 2), textwrap.wrap(head, 2 * side // 7)[:2], font, colour)
         for vi in range(nv):
-            img.paste(_tile(f["obs"][vi], side), (0, cap_h + vi * (side + 2)))
+            img.paste(view_tile(f["obs"][vi], side), (0, cap_h + vi * (side + 2)))
             sub = (_blank(side, "final" if final else "no subgoal") if f["subgoal"] is None
-                   else _tile(f["subgoal"][vi], side))
+                   else view_tile(f["subgoal"][vi], side))
             img.paste(sub, (side + 8, cap_h + vi * (side + 2)))
         out.append(img)
     return out

@@ -84,6 +84,7 @@ from cotd_maniskill.dataset import KeyframeDataset, residual_mask
 from cotd_maniskill.demo_format import DemoFileError
 from cotd_maniskill.inspect import scan
 from cotd_maniskill.tabletop_env import top_metres_per_pixel
+from eval.media import label_font, view_tile
 from eval.image_metrics import CLIPScorer, InceptionFeatures, fid, mse, psnr, ssim
 
 DEFAULT_SAMPLERS = ("ddim:50", "ddim:10", "dpm++:10", "dpm++:20")
@@ -425,15 +426,6 @@ def describe(facts: dict[str, Any]) -> str:
             f"Pixels in [0, 1]; SSIM gaussian 11x11, sigma 1.5; {place}.{clip}")
 
 
-def _font(size: int = 12):
-    from PIL import ImageFont
-
-    try:
-        return ImageFont.load_default(size=size)
-    except TypeError:  # Pillow < 10.1: the bitmap font, one size
-        return ImageFont.load_default()
-
-
 def contact_sheet(sheet: list[dict[str, Any]], names: Sequence[str], views: Sequence[str], path: Path,
                   min_side: int = 96) -> Path:
     """A PNG: one row per sample (x_(i-1), the true x_i, each setting's subgoal), every view of
@@ -444,7 +436,7 @@ def contact_sheet(sheet: list[dict[str, Any]], names: Sequence[str], views: Sequ
     h, w = sheet[0]["x_prev"].shape[-2:]
     scale = max(1, math.ceil(min_side / max(h, w)))
     cw, ch = w * scale, h * scale
-    pad, label_w, head_h, font = 6, 110, 22, _font(12)
+    pad, label_w, head_h, font = 6, 110, 22, label_font(12)
     row_h = len(views) * (ch + pad) + pad
     canvas = Image.new("RGB", (label_w + len(columns) * (cw + pad) + pad, head_h + len(sheet) * row_h), "white")
     draw = ImageDraw.Draw(canvas)
@@ -455,14 +447,13 @@ def contact_sheet(sheet: list[dict[str, Any]], names: Sequence[str], views: Sequ
         draw.line([(0, y0), (canvas.width, y0)], fill=(200, 200, 200))
         label = "\n".join([*textwrap.wrap(f"#{entry['index']} {entry['task']}", 17)[:3],
                            f"{entry['level']} step {entry['step']}/{entry['horizon']}"])
-        draw.multiline_text((4, y0 + pad), label, fill="black", font=_font(10))
+        draw.multiline_text((4, y0 + pad), label, fill="black", font=label_font(10))
         images = [entry["x_prev"], entry["x_cur"], *(entry["subgoals"][n] for n in names)]
         for v, view in enumerate(views):
             y = y0 + pad + v * (ch + pad)
-            draw.text((4, y + ch // 2 + 8), f"[{view}]", fill=(80, 80, 80), font=_font(10))
+            draw.text((4, y + ch // 2 + 8), f"[{view}]", fill=(80, 80, 80), font=label_font(10))
             for c, img in enumerate(images):
-                tile = Image.fromarray(img[v].permute(1, 2, 0).numpy()).resize((cw, ch), Image.NEAREST)
-                canvas.paste(tile, (label_w + pad + c * (cw + pad), y))
+                canvas.paste(view_tile(img[v], cw), (label_w + pad + c * (cw + pad), y))
     path.parent.mkdir(parents=True, exist_ok=True)
     canvas.save(path)
     return path
