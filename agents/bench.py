@@ -1,13 +1,16 @@
 """A benchmark of CoTDiffusion training that prints a table.
 
     python -m agents.bench train --data data/demos --preset cpu-small --steps 20 --workers 2
+    python -m agents.bench train --data data/demos --preset cpu-small --steps 10 --mixed-precision no bf16
 
 `train`: each stage (align, planner, low-level) run for --steps optimiser steps by the trainer
-itself (`agents.train.main` into a temporary run directory, --stage all), then per stage: the
+itself (`python -m agents.train` into a temporary run directory, --stage all), then per stage: the
 batch, seconds per step, samples per second and the share of the step spent waiting for the
 DataLoader's next batch (target <= 5 %), from the run's metrics.jsonl (`step_s`, `data_wait_s`).
 The first step of a stage (worker start-up, first allocations) is reported apart: s/step and
 samples/s are over steps 2..N; the data wait is given over all steps and over steps 2..N.
+With several --mixed-precision settings the stages run once per setting, one after the other
+in one process, and a last table gives each stage's s/step relative to the first setting.
 
 Sampler latency and the quality of the generated subgoals are measured by
 `python -m eval.subgoal_quality`.
@@ -17,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -30,23 +34,24 @@ DATA_WAIT_TARGET = 0.05
 # ---------------------------------------------------------------------------------- train
 def bench_train(data: list[str], preset: str, steps: int, workers: int, threads: int | None,
                 batch_size: int | None = None, low_level: str = "gcbc", extra: list[str] | None = None,
-                out: Path | None = None) -> list[dict[str, Any]]:
-    """Run `agents.train.main` (--stage all, `steps` per stage) into `out` (default: a temporary
-    directory) and return one row per stage from its metrics.jsonl."""
-    from agents import train
-
+                out: Path | None = None, mixed_precision: str = "no") -> list[dict[str, Any]]:
+    """Run `python -m agents.train` (--stage all, `steps` per stage) into `out` (default: a
+    temporary directory) and return one row per stage from its metrics.jsonl. A subprocess per
+    call: accelerate fixes the mixed-precision setting once per process."""
     with tempfile.TemporaryDirectory(prefix="agents-bench-train-") as tmp:
         run = Path(out) if out is not None else Path(tmp) / "run"
         argv = ["--data", *map(str, data), "--out", str(run), "--preset", preset, "--stage", "all",
                 "--steps", str(steps), "--workers", str(workers), "--low-level", low_level, "--no-progress",
-                "--save-every", str(10 ** 9)]
+                "--save-every", str(10 ** 9), "--mixed-precision", mixed_precision]
         if threads is not None:
             argv += ["--threads", str(threads)]
         if batch_size is not None:
             argv += ["--batch-size", str(batch_size)]
         if extra:
             argv += ["--set", *extra]
-        summary = train.main(argv)
+        done = subprocess.run([sys.executable, "-m", "agents.train", *argv], stdout=subprocess.PIPE, text=True)
+        if done.returncode != 0:
+            raise SystemExit(f"agents.bench: agents.train failed (exit {done.returncode}); its error is above")
         records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
         cfg = json.loads((run / "config.json").read_text())
     rows = []
@@ -65,14 +70,16 @@ def bench_train(data: list[str], preset: str, steps: int, workers: int, threads:
             "samples_per_s": sum(r["batch"] for r in steady) / step_s if step_s > 0 else float("nan"),
             "data_wait": sum(r["data_wait_s"] for r in recs) / max(1e-12, sum(r["step_s"] for r in recs)),
             "data_wait_steady": sum(r["data_wait_s"] for r in steady) / max(1e-12, step_s),
-            "stage_seconds": summary.get(stage, {}).get("seconds"),
+            "stage_seconds": recs[-1]["time"] - recs[0]["time"] + recs[0]["step_s"],
         })
     return rows
 
 
-def print_train_table(rows: list[dict[str, Any]], preset: str, workers: int, threads: int | None) -> None:
+def print_train_table(rows: list[dict[str, Any]], preset: str, workers: int, threads: int | None,
+                      mixed_precision: str = "no") -> None:
     shown = threads if threads is not None else "1 (the trainer's CPU default)"
-    print(f"agents.train per stage, preset {preset}, {workers} DataLoader workers, {shown} torch threads")
+    print(f"agents.train per stage, preset {preset}, {workers} DataLoader workers, {shown} torch threads, "
+          f"mixed precision {mixed_precision}")
     print(f"{'stage':10s} {'batch':>5s} {'steps':>5s} {'step 1 s':>8s} {'s/step':>8s} {'samples/s':>9s} "
           f"{'wait all':>8s} {'wait 2..N':>9s}  target")
     for r in rows:
@@ -85,7 +92,8 @@ def print_train_table(rows: list[dict[str, Any]], preset: str, workers: int, thr
 
 
 # ---------------------------------------------------------------------------------- CLI
-def main(argv=None) -> list[dict[str, Any]]:
+def main(argv=None) -> dict[str, list[dict[str, Any]]]:
+    """The rows of each --mixed-precision setting: {setting: [one row per stage]}."""
     parser = argparse.ArgumentParser(prog="python -m agents.bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="what", required=True)
@@ -99,16 +107,30 @@ def main(argv=None) -> list[dict[str, Any]]:
     t.add_argument("--low-level", default="gcbc", choices=("gcbc", "dp"))
     t.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides (agents.train --set)")
     t.add_argument("--out", type=Path, default=None, help="keep the run here (default: a temporary directory)")
+    t.add_argument("--mixed-precision", nargs="+", default=["no"], choices=("no", "bf16", "fp16"),
+                   help="autocast setting(s) of the trainer; several are run one after the other and compared")
     args = parser.parse_args(argv)
     for name in ("steps", "threads", "batch_size"):
         value = getattr(args, name, None)
         if value is not None and value <= 0:
             parser.error(f"--{name.replace('_', '-')} must be > 0, got {value}")
-    rows = bench_train(args.data, args.preset, args.steps, args.workers, args.threads, args.batch_size,
-                       args.low_level, args.set, args.out)
+    if args.out is not None and len(args.mixed_precision) > 1:
+        parser.error("--out keeps one run: give one --mixed-precision setting with it")
+    results = {}
+    for setting in args.mixed_precision:
+        results[setting] = bench_train(args.data, args.preset, args.steps, args.workers, args.threads,
+                                       args.batch_size, args.low_level, args.set, args.out, setting)
     sys.stderr.flush()
-    print_train_table(rows, args.preset, args.workers, args.threads)
-    return rows
+    for setting, rows in results.items():
+        print_train_table(rows, args.preset, args.workers, args.threads, setting)
+    if len(results) > 1:
+        first, *others = args.mixed_precision
+        base = {r["stage"]: r["s_per_step"] for r in results[first]}
+        print(f"s/step relative to mixed precision {first}:")
+        for setting in others:
+            print(f"  {setting}: " + ", ".join(f"{r['stage']} {r['s_per_step'] / base[r['stage']]:.2f}x"
+                                              for r in results[setting]))
+    return results
 
 
 if __name__ == "__main__":

@@ -23,9 +23,14 @@ are the paper's values):
   3 self-attention blocks x 8 heads, cross-attention 3 blocks x 8 heads, DDIM 50, CFG 2.0,
   EMA 0.999, 128 px).
 
-Both CPU presets train the planner with `prediction_type="v_prediction"`: at CPU scale the
-paper's epsilon objective learns far too slowly (a one-pair overfit samples the right image
-after ~120 steps with v, ~800 with epsilon; see `agents.planner`). `paper` keeps epsilon.
+The CPU presets depart from the paper where its choices do not learn at CPU scale (`paper`
+keeps them all): the planner diffuses the change x_i - x_(i-1) (`target="residual"`) and
+predicts x_0 (`prediction_type="sample"`): on the cpu-small pick-in-order data, 200 steps give
+subgoals at MSE 0.0005 against the true keyframe, where the paper's image target with
+v-prediction gives 0.017 (residual with v: 0.044); epsilon learns slower still (a one-pair
+overfit needs ~800 steps where v needs ~120). The low-level head uses the early-fusion
+`encoder="conv-keypoints"`: after 600 steps its pick and place positions are 2.4 / 2.8 cm off
+on held-out seeds, where the cross-attention head still predicted the mean action (18 cm).
 
     cfg = CoTDiffusionConfig.from_preset("cpu-tiny", **{"planner.guidance_scale": 3.0},
                                          low_level={"head": "dp"})
@@ -391,6 +396,7 @@ class ProgressHeadConfig(ConfigBase):
 
 
 PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
+PLANNER_TARGETS = ("image", "residual")
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
 
 
@@ -402,7 +408,11 @@ class PlannerConfig(ConfigBase):
     blocks; the mid block, at the lowest resolution, always has one. `attention_heads` is the
     number of heads. §E.1 does not give the UNet's widths; the defaults are a common 128 px
     pixel-space choice. `prediction_type` is what the UNet predicts: "epsilon" (the noise, the
-    paper), "v_prediction" (the CPU presets: it learns far faster at small scale) or "sample"."""
+    paper), "v_prediction" (the CPU presets: it learns far faster at small scale) or "sample".
+    `target` is what is diffused: "image", the subgoal x_i itself (the paper), or "residual",
+    the change (x_i - x_{i-1}) / 2, which the sampler adds back to x_{i-1}; then the unchanged
+    background is the easy zero target and not a copy the UNet must learn pixel for pixel
+    (the CPU presets; see `agents.planner`)."""
 
     part: ClassVar[str] = "planner"
     num_views: int = 2
@@ -417,6 +427,7 @@ class PlannerConfig(ConfigBase):
     num_train_timesteps: int = 1000
     beta_schedule: str = "squaredcos_cap_v2"
     prediction_type: str = "epsilon"
+    target: str = "image"
     p_uncond: float = 0.1
     guidance_scale: float = 2.0
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -442,6 +453,7 @@ class PlannerConfig(ConfigBase):
             self._fail("image_size", f"{self.image_size} must be divisible by 2**(levels - 1) = {2 ** downsamplings}")
         self._one_of("beta_schedule", BETA_SCHEDULES)
         self._one_of("prediction_type", PREDICTION_TYPES)
+        self._one_of("target", PLANNER_TARGETS)
         self._fraction("p_uncond")
         if self.guidance_scale < 1:
             self._fail("guidance_scale", f"must be >= 1, got {self.guidance_scale!r}")
@@ -454,6 +466,7 @@ class PlannerConfig(ConfigBase):
 
 
 HEADS = ("gcbc", "dp")
+LOW_LEVEL_ENCODERS = ("cross-attention", "conv-keypoints")
 NORMALIZER_MODES = ("minmax", "meanstd")
 
 
@@ -463,10 +476,19 @@ class LowLevelConfig(ConfigBase):
     width 768 as the ViT, 4 ViT layers, 3 cross-attention blocks x 8 heads, a 5-layer MLP).
     `heads` serves both the encoder and the fusion blocks (the paper's ViT has 24); `mlp_layers`
     counts the Linear layers of the gcbc head; `dp_*` configure the diffusion-policy head
-    (diffusion_policy's 100 DDPM steps for training, 10 DDIM steps for sampling)."""
+    (diffusion_policy's 100 DDPM steps for training, 10 DDIM steps for sampling).
+
+    `encoder` is how the two images become the head's feature: "cross-attention" (§E.2: a ViT
+    on each image, observation tokens querying subgoal tokens; `patch_size`, `encoder_layers`,
+    `fusion_blocks`) or "conv-keypoints" (early fusion for small data: per view, the observation,
+    the subgoal and their difference stacked as channels through a CNN of `conv_channels`, read
+    out as `keypoints` spatial-softmax keypoints; see `agents.low_level`)."""
 
     part: ClassVar[str] = "low_level"
     head: str = "gcbc"
+    encoder: str = "cross-attention"
+    conv_channels: tuple[int, ...] = (32, 64, 64)
+    keypoints: int = 16
     num_views: int = 2
     image_size: int = 128
     patch_size: int = 16
@@ -491,6 +513,12 @@ class LowLevelConfig(ConfigBase):
 
     def validate(self):
         self._one_of("head", HEADS)
+        self._one_of("encoder", LOW_LEVEL_ENCODERS)
+        self._positive("keypoints")
+        if not self.conv_channels or not all(c > 0 for c in self.conv_channels):
+            self._fail("conv_channels", f"must be positive ints, got {self.conv_channels!r}")
+        if self.encoder == "conv-keypoints" and any(c % 8 for c in self.conv_channels):
+            self._fail("conv_channels", f"must be multiples of 8 (group norm of 8 groups), got {self.conv_channels!r}")
         self._positive("num_views", "image_size", "patch_size", "dim", "heads", "encoder_layers", "fusion_blocks",
                        "mlp_layers", "mlp_hidden", "action_dim", "num_end_effectors", "dp_hidden", "dp_layers",
                        "dp_train_timesteps", "dp_inference_steps")
@@ -606,10 +634,11 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "planner": dict(
             image_size=32, block_out_channels=(16, 32), attention_levels=(False, True),
             layers_per_block=1, cross_attention_dim=32, attention_heads=2, norm_num_groups=8,
-            prediction_type="v_prediction",
+            prediction_type="sample", target="residual",
             optim=dict(lr=1e-3, warmup_steps=10, total_steps=200, batch_size=8),
         ),
         "low_level": dict(
+            encoder="conv-keypoints", conv_channels=(16, 32),
             image_size=32, patch_size=8, dim=32, encoder_layers=1, heads=2, fusion_blocks=1,
             mlp_layers=3, mlp_hidden=64, dp_hidden=64, dp_layers=3, dp_train_timesteps=50,
             dp_inference_steps=8,
@@ -631,13 +660,14 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "planner": dict(
             image_size=64, block_out_channels=(32, 64, 128), attention_levels=(False, False, True),
             layers_per_block=1, cross_attention_dim=128, attention_heads=4, norm_num_groups=16,
-            prediction_type="v_prediction",
+            prediction_type="sample", target="residual",
             optim=dict(lr=2e-4, warmup_steps=200, total_steps=20_000, batch_size=16),
         ),
         "low_level": dict(
+            encoder="conv-keypoints",
             image_size=64, patch_size=8, dim=128, encoder_layers=2, heads=4, fusion_blocks=2,
             mlp_hidden=256, dp_hidden=256, dp_layers=4,
-            optim=dict(lr=3e-4, warmup_steps=200, total_steps=50_000, batch_size=32),
+            optim=dict(lr=1e-3, warmup_steps=50, total_steps=50_000, batch_size=32),
         ),
         "data": {"image_size": 64},
         "inference": {"sampling_steps": 20},

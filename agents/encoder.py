@@ -96,10 +96,10 @@ class ObjectEncoder(nn.Module):
         if len(objs) == 0:
             return torch.zeros(0, self.cfg.embed_dim, device=self.device)
         image = self.vit(objs.crops)
-        box = torch.zeros(len(objs), self.cfg.bbox_dim, device=self.device)
+        box = torch.zeros(len(objs), self.cfg.bbox_dim, device=self.device, dtype=image.dtype)
         for v, box_mlp in enumerate(self.bbox_mlp):
             sel = objs.views == v
-            box[sel] = box_mlp(objs.boxes[sel])
+            box[sel] = box_mlp(objs.boxes[sel]).to(box.dtype)  # under autocast the MLP's dtype may differ
         return self.proj(torch.cat([image, box], dim=1))
 
 

@@ -12,7 +12,18 @@ observation towards the (generated) subgoal image.
 into a cross-attention block": observation tokens query, subgoal tokens are keys and values
 (3 blocks, 8 heads at the paper's size). The visual encoder is a small ViT (patchify conv,
 position and view embeddings, transformer layers); both views' tokens are concatenated, front
-then top. Actions are primitives (pose0 x, y, yaw, pose1 x, y, yaw), normalised by
+then top.
+
+`encoder="conv-keypoints"` (the CPU presets) replaces the ViT and the cross-attention by early
+fusion: per view, [observation, subgoal, subgoal - observation] as 9 channels through a small
+CNN, read out by spatial softmax (Levine et al. 2016; diffusion_policy's image encoder) as
+keypoints (expected x, y of each of K maps) and the feature under each keypoint. A primitive is
+"pick where something left, place where it appeared", a local comparison of the two images
+that a CNN computes in its first layer and spatial softmax turns into coordinates. Measured on
+the cpu-small pick-in-order data (901 samples), the cross-attention head's loss stayed flat for
+600 steps (it predicted the mean action); see the README for both.
+
+Actions are primitives (pose0 x, y, yaw, pose1 x, y, yaw), normalised by
 `agents.normalizer.ActionNormalizer`, whose statistics are saved with the weights.
 """
 
@@ -89,6 +100,61 @@ class CrossAttentionFusion(nn.Module):
         return self.norm(x[:, 0])
 
 
+class KeypointEncoder(nn.Module):
+    """Early-fusion encoder: observation and subgoal (B, V, 3, H, W) uint8 + end effector ->
+    feature (B, dim). Per view (one CNN for all views): the CNN's last map gives K spatial-softmax
+    keypoints (x, y in [-1, 1]) and, under each, a softmax-weighted 8-channel feature; the views'
+    keypoints, concatenated in view order, and the end-effector one-hot go through an MLP."""
+
+    POINT_FEATURES = 8
+
+    def __init__(self, cfg: LowLevelConfig):
+        super().__init__()
+        self.cfg = cfg
+        layers, width = [], 9
+        for i, c in enumerate(cfg.conv_channels):
+            stride = 2 if 0 < i < len(cfg.conv_channels) - 1 else 1
+            layers += [nn.Conv2d(width, c, 3, stride=stride, padding=1), nn.GroupNorm(8, c), nn.Mish()]
+            width = c
+        self.cnn = nn.Sequential(*layers)
+        self.to_maps = nn.Conv2d(width, cfg.keypoints, 1)
+        self.to_point_features = nn.Conv2d(width, self.POINT_FEATURES, 1)
+        # sharp maps from the start: at temperature 1 every keypoint sat near the image centre and
+        # the readout learnt the mean action before it learnt to look (measured: flat loss)
+        self.log_temperature = nn.Parameter(torch.tensor(2.0))
+        per_view = cfg.keypoints * (2 + self.POINT_FEATURES)
+        # no closing LayerNorm: it scaled the small differences between samples away
+        self.readout = nn.Sequential(nn.Linear(cfg.num_views * per_view + cfg.num_end_effectors, cfg.dim), nn.Mish(),
+                                     nn.Linear(cfg.dim, cfg.dim))
+        self.num_end_effectors = cfg.num_end_effectors
+
+    def forward(self, obs_rgb: torch.Tensor, goal_rgb: torch.Tensor, end_effector: torch.Tensor) -> torch.Tensor:
+        cfg = self.cfg
+        expected = (cfg.num_views, 3, cfg.image_size, cfg.image_size)
+        for name, images in (("obs_rgb", obs_rgb), ("goal_rgb", goal_rgb)):
+            if images.dtype != torch.uint8 or images.ndim != 5 or tuple(images.shape[1:]) != expected:
+                raise ValueError(f"{name}: expected uint8 images (B, {', '.join(map(str, expected))}), got "
+                                 f"{images.dtype} {tuple(images.shape)}")
+        end_effector = end_effector.long()
+        if end_effector.shape != obs_rgb.shape[:1] or not bool(
+                ((end_effector >= 0) & (end_effector < self.num_end_effectors)).all()):
+            raise ValueError(f"end_effector must be (B,) ints in [0, {self.num_end_effectors}), got {end_effector}")
+        b, v = obs_rgb.shape[:2]
+        obs = obs_rgb.flatten(0, 1).float() / 127.5 - 1.0
+        goal = goal_rgb.flatten(0, 1).float() / 127.5 - 1.0
+        fmap = self.cnn(torch.cat([obs, goal, goal - obs], dim=1))
+        h, w = fmap.shape[-2:]
+        attention = (self.to_maps(fmap).flatten(2) * self.log_temperature.exp()).softmax(dim=-1)  # (BV, K, HW)
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, h, device=fmap.device, dtype=attention.dtype),
+                                torch.linspace(-1, 1, w, device=fmap.device, dtype=attention.dtype), indexing="ij")
+        grid = torch.stack([xs.flatten(), ys.flatten()], dim=1)  # (HW, 2)
+        points = attention @ grid  # (BV, K, 2)
+        point_features = attention @ self.to_point_features(fmap).flatten(2).transpose(1, 2)  # (BV, K, 8)
+        per_view = torch.cat([points, point_features], dim=2).reshape(b, -1)
+        one_hot = F.one_hot(end_effector, self.num_end_effectors).to(per_view.dtype)
+        return self.readout(torch.cat([per_view, one_hot], dim=1))
+
+
 def _mlp(sizes: list[int]) -> nn.Sequential:
     layers = []
     for i in range(len(sizes) - 1):
@@ -160,8 +226,11 @@ class LowLevelPolicy(nn.Module):
     def __init__(self, cfg: LowLevelConfig):
         super().__init__()
         self.cfg = cfg
-        self.encoder = VisualEncoder(cfg)
-        self.fusion = CrossAttentionFusion(cfg)
+        if cfg.encoder == "cross-attention":
+            self.encoder = VisualEncoder(cfg)
+            self.fusion = CrossAttentionFusion(cfg)
+        else:
+            self.keypoints = KeypointEncoder(cfg)
         self.normalizer = ActionNormalizer(cfg.action_dim, cfg.angle_dims, cfg.normalizer)
         head = GCBCHead if cfg.head == "gcbc" else DiffusionHead
         self.head = head(cfg, self.normalizer.normalized_dim)
@@ -170,6 +239,8 @@ class LowLevelPolicy(nn.Module):
         """The fused feature (B, dim) of observation, subgoal and end effector."""
         if obs_rgb.shape != goal_rgb.shape:
             raise ValueError(f"obs_rgb {tuple(obs_rgb.shape)} and goal_rgb {tuple(goal_rgb.shape)} differ in shape")
+        if self.cfg.encoder == "conv-keypoints":
+            return self.keypoints(obs_rgb, goal_rgb, end_effector.to(obs_rgb.device))
         tokens = self.encoder(torch.cat([obs_rgb, goal_rgb]))
         obs_tokens, goal_tokens = tokens.chunk(2)
         return self.fusion(obs_tokens, goal_tokens, end_effector.to(tokens.device))
@@ -198,5 +269,5 @@ class LowLevelPolicy(nn.Module):
         return load_checkpoint(cls, LowLevelConfig, path, device)
 
 
-__all__ = ["HEADS", "LowLevelConfig", "VisualEncoder", "CrossAttentionFusion", "GCBCHead", "DiffusionHead",
-           "LowLevelPolicy"]
+__all__ = ["HEADS", "LowLevelConfig", "VisualEncoder", "CrossAttentionFusion", "KeypointEncoder", "GCBCHead",
+           "DiffusionHead", "LowLevelPolicy"]

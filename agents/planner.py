@@ -20,6 +20,12 @@ one-pair overfit samples the right image after ~120 steps where epsilon needs ~8
 - with probability `p_uncond` the cross-attention condition is replaced by a learned null token
   (classifier-free guidance, Ho & Salimans 2022); the image condition is never dropped.
 
+With `target="residual"` (the CPU presets) what is diffused is the change r = (x_i - x_{i-1}) / 2
+(in [-1, 1] like an image) and the subgoal is x_{i-1} + 2 r: the unchanged background is then
+r = 0 rather than a pixel-exact copy of the condition that the UNet has to learn. Measured on
+the cpu-small pick-in-order run, an image-target planner after 1000 steps still redraws the
+whole scene with speckle noise and loses to copying x_{i-1}; see the README's figures.
+
 Sampling lives in `agents.samplers`. Images go in and come out as uint8 (B, V, 3, H, W).
 
 The configs (`PlannerConfig`, `OptimConfig`, `PRESETS`) live in `agents.config` and are
@@ -175,6 +181,15 @@ class VisualPlanner(nn.Module):
         hidden = torch.where(drop[:, None, None], self.null_token.to(hidden.dtype).expand_as(hidden), hidden)
         return hidden, torch.where(drop[:, None], null_mask, cond_mask)
 
+    def to_target(self, x_target: torch.Tensor, x_cond: torch.Tensor) -> torch.Tensor:
+        """What is diffused for the target image (model range, `images_to_model`): the image, or
+        with `target="residual"` the change (x_target - x_cond) / 2."""
+        return x_target if self.cfg.target == "image" else (x_target - x_cond) / 2
+
+    def from_target(self, x: torch.Tensor, x_cond: torch.Tensor) -> torch.Tensor:
+        """The image (model range) from a sampled target: the inverse of `to_target`."""
+        return x if self.cfg.target == "image" else (x_cond + 2 * x).clamp(-1, 1)
+
     def predict(self, x_t: torch.Tensor, t: torch.Tensor, x_cond: torch.Tensor, hidden: torch.Tensor,
                 mask: torch.Tensor, direction: torch.Tensor) -> torch.Tensor:
         """The UNet's output (epsilon by default) for x_t at step t given x_cond, the encoded
@@ -195,6 +210,7 @@ class VisualPlanner(nn.Module):
         direction = direction.long()
         if direction.shape != (x0.shape[0],) or not bool(((direction == 0) | (direction == 1)).all()):
             raise ValueError(f"direction must be (B,) of 0 (forward) / 1 (backward), got {direction}")
+        x0 = self.to_target(x0, xc)
         b, device = x0.shape[0], x0.device
         noise = torch.randn(x0.shape, generator=generator, device=device)
         t = torch.randint(0, self.cfg.num_train_timesteps, (b,), generator=generator, device=device)

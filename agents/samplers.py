@@ -47,7 +47,8 @@ def sample(planner: VisualPlanner, x_cond: torch.Tensor, cond_tokens: torch.Tens
            generator: torch.Generator | None = None, direction: int = VisualPlanner.FORWARD) -> torch.Tensor:
     """Draw x_target ~ E_phi(x_cond, condition): uint8 (B, V, 3, H, W) from uint8 x_cond of the same
     shape. `steps` defaults to `DEFAULT_STEPS[sampler]`, `guidance_scale` to the planner config's
-    (2.0). With guidance 1 only the conditional model runs. Use the EMA copy of the planner at
+    (2.0). With guidance 1 only the conditional model runs. A residual-target planner samples the
+    change and returns x_cond plus it. Use the EMA copy of the planner at
     test time. The result depends only on the inputs and `generator`'s state."""
     cfg = planner.cfg
     scheduler = make_scheduler(cfg, sampler)
@@ -81,7 +82,7 @@ def sample(planner: VisualPlanner, x_cond: torch.Tensor, cond_tokens: torch.Tens
             eps_cond, eps_uncond = planner.predict(torch.cat([x_in, x_in]), t, xc, hidden, mask, directions).chunk(2)
             eps = eps_uncond + scale * (eps_cond - eps_uncond)
         x = scheduler.step(eps, t, x, generator=generator).prev_sample
-    return model_to_images(x, cfg.num_views)
+    return model_to_images(planner.from_target(x, xc[:b]), cfg.num_views)
 
 
 __all__ = ["SAMPLERS", "DEFAULT_STEPS", "make_scheduler", "sample"]

@@ -34,7 +34,12 @@ was never interrupted. The data order is a permutation seeded by (seed, stage, e
 (`ResumableBatches`), and the checkpoint stores the epoch and the position within it. The model config requested (preset, --set,
 --low-level) must equal the checkpoint's: a mismatch is refused, naming the fields; a stage's
 `optim.total_steps` may grow (train further). Stages already trained to --steps are skipped,
-so `--stage align` then `--stage planner --resume` is the same as `--stage all`.
+so `--stage align` then `--stage planner --resume` is the same as `--stage all`. The alignment
+module cannot be trained further once the planner has been trained on it; the low-level head
+depends on neither and may be trained before the planner. A stage not
+trained yet may be reconfigured on --resume (its part of the config, e.g. `--set
+planner.target=residual` before the planner's first step): its weights are then initialised anew
+and only the trained stages' weights are loaded.
 
 Runs unchanged under `accelerate launch` on many GPUs (each process reads its own slice of
 every global batch; `--batch-size` is per process) and on CPU as a plain process (one torch
@@ -58,11 +63,11 @@ import numpy as np
 import torch
 from accelerate import Accelerator
 from accelerate.utils import DistributedDataParallelKwargs, set_seed
-from safetensors.torch import load_model
+from safetensors.torch import load_file, load_model
 from torch.utils.data import DataLoader, Sampler
 from tqdm.auto import tqdm
 
-from agents.config import CoTDiffusionConfig, PRESETS, config_diff, parse_overrides
+from agents.config import PART_CONFIGS, CoTDiffusionConfig, PRESETS, config_diff, parse_overrides
 from agents.planner import make_lr_scheduler, make_optimizer
 from agents.policy import STAGE_FIELDS, STAGE_PART, STAGES, WEIGHTS_NAME, CoTDiffusionPolicy
 from cotd_maniskill.dataset import KeyframeDataset, collate
@@ -215,14 +220,24 @@ def requested_config(args, overrides: dict[str, Any], dataset: KeyframeDataset,
         raise TrainError(f"invalid config: {err}") from None
 
 
+#: The stages each stage is trained on top of: the planner on the frozen alignment module; the
+#: low-level head stands alone (its own encoder, the true keyframes), so it may come before the planner.
+BUILT_ON = {"align": (), "planner": ("align",), "low-level": ()}
+#: The config parts and the weights (state-dict prefixes) of each stage's modules.
+STAGE_CONFIG_PARTS = {"align": tuple(PART_CONFIGS), "planner": ("planner",), "low-level": ("low_level",)}
+STAGE_WEIGHTS = {"align": ("alignment.",), "planner": ("planner.", "planner_ema."), "low-level": ("low_level.",)}
+
+
 def check_resume_config(saved: CoTDiffusionConfig, wanted: CoTDiffusionConfig, resumed_stage: str | None,
-                        path: Path) -> None:
+                        path: Path, untrained: tuple[str, ...] = ()) -> None:
     """Refuse a checkpoint whose model differs from the one requested, naming the fields. The
     optimiser of the stage that goes on from the checkpoint (`resumed_stage`) must match too,
-    but for its total_steps (a stage may be trained further)."""
+    but for its total_steps (a stage may be trained further). The parts of the `untrained` stages
+    may differ: nothing of them has been learnt yet."""
+    free = RESUME_FREE + tuple(f"{part}." for stage in untrained for part in STAGE_CONFIG_PARTS[stage])
     diffs = []
     for key, a, b in config_diff(saved.to_dict(), wanted.to_dict()):
-        if key.startswith(RESUME_FREE):
+        if key.startswith(free):
             continue
         if ".optim." in key:
             part = key.split(".optim.")[0]
@@ -237,6 +252,29 @@ def check_resume_config(saved: CoTDiffusionConfig, wanted: CoTDiffusionConfig, r
 
 
 # ---------------------------------------------------------------------------------- checkpoints
+def untrained_stages(state: dict[str, Any]) -> tuple[str, ...]:
+    """The stages of which a checkpoint holds no trained step."""
+    progress = {**state["stages_done"], state["stage"]: state["step"]}
+    return tuple(s for s in STAGES if progress.get(s, 0) == 0)
+
+
+def load_trained_weights(policy: CoTDiffusionPolicy, path: Path, untrained: tuple[str, ...]) -> None:
+    """Load a checkpoint's weights into `policy`, but for those of the `untrained` stages, which
+    keep their fresh initialisation (their config may have changed since the checkpoint)."""
+    if not untrained:
+        load_model(policy, str(path))
+        return
+    skip = tuple(prefix for stage in untrained for prefix in STAGE_WEIGHTS[stage])
+    kept = {k: v for k, v in load_file(str(path)).items() if not k.startswith(skip)}
+    missing, unexpected = policy.load_state_dict(kept, strict=False)
+    # the checkpoint stores a tensor shared by two modules once (safetensors' save_model)
+    loaded = {t.data_ptr() for k, t in policy.state_dict().items() if k in kept}
+    own = policy.state_dict()
+    missing = [k for k in missing if not k.startswith(skip) and own[k].data_ptr() not in loaded]
+    if missing or unexpected:
+        raise TrainError(f"{path}: weights do not fit the model: missing {missing[:5]}, unexpected {unexpected[:5]}")
+
+
 def save_checkpoint(accelerator: Accelerator, run: Path, policy: CoTDiffusionPolicy, state: dict[str, Any]):
     """Write RUN/checkpoint atomically (RUN/checkpoint.tmp renamed)."""
     tmp, final, old = run / f"{CHECKPOINT_DIR}.tmp", run / CHECKPOINT_DIR, run / f"{CHECKPOINT_DIR}.old"
@@ -281,6 +319,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--save-every", type=int, default=500, help="checkpoint every N steps (and at each stage's end)")
     p.add_argument("--log-every", type=int, default=1, help="write metrics every N steps")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: 1 on CPU, torch's on GPU)")
+    p.add_argument("--mixed-precision", default=None, choices=("no", "bf16", "fp16"),
+                   help="autocast the forward passes (default: accelerate's setting, normally no); bf16 runs "
+                        "on CPUs with AVX512-BF16/AMX too (the cpu-small planner step: 1.8x faster here)")
     p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
     args = p.parse_args(argv)
     for name in ("steps", "batch_size", "save_every", "log_every", "threads"):
@@ -296,7 +337,8 @@ def main(argv=None) -> dict[str, Any]:
     """Run the training; returns a summary {stage: {steps, loss, samples_per_s, seconds}, "run": path}.
     Raises TrainError (and DemoFileError for damaged data) with a message saying what is wrong."""
     args = parse_args(argv)
-    accelerator = Accelerator(kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
+    accelerator = Accelerator(mixed_precision=args.mixed_precision,
+                              kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     elif accelerator.device.type == "cpu":
@@ -331,7 +373,7 @@ def main(argv=None) -> dict[str, Any]:
         cfg = cfg.with_overrides(**{f"{STAGE_PART[s]}.optim": saved.get(f"{STAGE_PART[s]}.optim").to_dict()
                                     for s in STAGES if s not in stages})
         goes_on = state["stage"] in stages and state["step"] < cfg.get(f"{STAGE_PART[state['stage']]}.optim.total_steps")
-        check_resume_config(saved, cfg, state["stage"] if goes_on else None, ckpt)
+        check_resume_config(saved, cfg, state["stage"] if goes_on else None, ckpt, untrained_stages(state))
         if goes_on and state["seed"] != args.seed:
             raise TrainError(f"{ckpt} was trained with --seed {state['seed']}; resume it with the same seed")
         if goes_on and state["world_size"] != accelerator.num_processes:
@@ -342,9 +384,9 @@ def main(argv=None) -> dict[str, Any]:
     progress = dict(done)
     if state is not None:
         progress[state["stage"]] = state["step"]
-    for stage in stages:  # a stage trained further after a later stage was trained on it: refused
+    for stage in stages:  # a stage trained further after a stage built on it was trained: refused
         if progress.get(stage, 0) < cfg.get(f"{STAGE_PART[stage]}.optim.total_steps"):
-            later = [s for s in STAGES[STAGES.index(stage) + 1:] if progress.get(s, 0) > 0]
+            later = [s for s in STAGES if stage in BUILT_ON[s] and progress.get(s, 0) > 0]
             if later:
                 raise TrainError(f"{run}: cannot train {stage} further ({progress.get(stage, 0)} steps) after "
                                  f"{', '.join(later)} was trained on it; train into a new --out")
@@ -352,7 +394,7 @@ def main(argv=None) -> dict[str, Any]:
     set_seed(args.seed)  # the initial weights: the same in every process and every run of this seed
     policy = CoTDiffusionPolicy(cfg)
     if state is not None:
-        load_model(policy, str(ckpt / WEIGHTS_NAME))
+        load_trained_weights(policy, ckpt / WEIGHTS_NAME, untrained_stages(state))
     policy.to(accelerator.device)
     if accelerator.is_main_process:
         run.mkdir(parents=True, exist_ok=True)

@@ -181,14 +181,18 @@ def test_forward_and_backward_directions_are_told_apart():
 # ----------------------------------------------------------------------------------- samplers
 
 
+@pytest.mark.parametrize("target_kind", ["image", "residual"])
 @pytest.mark.parametrize("prediction_type", ["epsilon", "v_prediction", "sample"])
 @pytest.mark.parametrize("sampler", ["ddim", "dpm++"])
-def test_samplers_recover_the_target_from_an_exact_model(sampler, prediction_type):
-    """With the exact model of a one-image data set, the loop (timesteps, scaling, step) lands on it."""
-    cfg = PlannerConfig.from_preset("cpu-tiny", prediction_type=prediction_type)
+def test_samplers_recover_the_target_from_an_exact_model(sampler, prediction_type, target_kind):
+    """With the exact model of a one-image data set, the loop (timesteps, scaling, step) lands on it;
+    a residual-target planner lands on x_cond + the change."""
+    cfg = PlannerConfig.from_preset("cpu-tiny", prediction_type=prediction_type, target=target_kind)
     planner = VisualPlanner(cfg)
-    target = random_images(1, 32)
-    x0 = images_to_model(target)
+    target, x_cond = random_images(1, 32), random_images(1, 32, seed=1)
+    x0 = planner.to_target(images_to_model(target), images_to_model(x_cond))
+    if target_kind == "residual":
+        assert not torch.equal(x0, images_to_model(target))
     alphas = planner.noise_scheduler.alphas_cumprod
 
     def exact(x_t, t, *_):
@@ -197,7 +201,7 @@ def test_samplers_recover_the_target_from_an_exact_model(sampler, prediction_typ
         return {"epsilon": eps, "v_prediction": a.sqrt() * eps - (1 - a).sqrt() * x0, "sample": x0}[prediction_type]
 
     planner.predict = exact
-    out = sample(planner, random_images(1, 32, seed=1), *condition(cfg, 1), sampler=sampler, steps=8,
+    out = sample(planner, x_cond, *condition(cfg, 1), sampler=sampler, steps=8,
                  guidance_scale=1.0, generator=torch.Generator().manual_seed(0))
     assert (out.int() - target.int()).abs().max() <= 1
 
@@ -240,7 +244,7 @@ def test_guidance_scale_one_is_the_conditional_model():
         for t in scheduler.timesteps:
             eps = planner.predict(x, t, images_to_model(x_cond), hidden, kept, torch.zeros(2, dtype=torch.long))
             x = scheduler.step(eps, t, x, generator=generator).prev_sample
-    reference = model_to_images(x, views=2)
+    reference = model_to_images(planner.from_target(x, images_to_model(x_cond)), views=2)
 
     guided_once = draw(1.0)
     assert torch.equal(guided_once, reference)
@@ -253,12 +257,13 @@ def test_guidance_scale_one_is_the_conditional_model():
 # --------------------------------------------------------------------------- overfit one pair
 
 
-def overfit_one_pair(size: int, steps: int, prediction_type: str, samplers: dict[str, int]) -> dict[str, tuple]:
+def overfit_one_pair(size: int, steps: int, prediction_type: str, samplers: dict[str, int],
+                     target: str = "image") -> dict[str, tuple]:
     """Train on one (x_{i-1}, x_i) pair, forward direction, then sample x_i from x_{i-1} with each
     sampler (name: steps); return {sampler: (MSE(sample, x_i), MSE(x_{i-1}, x_i))}."""
     side = size * 3 // 8
     x_prev, x_cur = scene(size, 1, 1, side), scene(size, size - side - 1, size - side - 1, side)
-    cfg = PlannerConfig.from_preset("cpu-tiny", image_size=size, prediction_type=prediction_type,
+    cfg = PlannerConfig.from_preset("cpu-tiny", image_size=size, prediction_type=prediction_type, target=target,
                                     optim=dict(lr=3e-3, warmup_steps=10, total_steps=steps, batch_size=16))
     torch.manual_seed(0)
     planner = VisualPlanner(cfg)
@@ -278,9 +283,17 @@ def overfit_one_pair(size: int, steps: int, prediction_type: str, samplers: dict
 
 
 def test_overfit_one_pair_quick():
-    """The fast variant: 16 px and v-prediction, which converges in far fewer steps than epsilon."""
+    """The fast variant: 16 px and v-prediction, which converges in far fewer steps than epsilon
+    (the image target, as the paper)."""
     for sampler, (got, baseline) in overfit_one_pair(16, 120, "v_prediction", {"ddim": 10, "dpm++": 10}).items():
         assert got < baseline, (sampler, got, baseline)
+
+
+def test_overfit_one_pair_residual_x0():
+    """The CPU presets' parameterisation: the change x_i - x_(i-1), predicted as x_0 ("sample")."""
+    for sampler, (got, baseline) in overfit_one_pair(16, 120, "sample", {"ddim": 10, "dpm++": 10},
+                                                     target="residual").items():
+        assert got < 0.5 * baseline, (sampler, got, baseline)
 
 
 @pytest.mark.slow
@@ -334,9 +347,9 @@ def primitive_actions(n: int, seed: int = 0) -> torch.Tensor:
     return low + (high - low) * torch.rand(n, 6, generator=g)
 
 
-def fitted_policy(head: str, batch_size: int = 6):
+def fitted_policy(head: str, batch_size: int = 6, encoder: str = "conv-keypoints"):
     torch.manual_seed(0)
-    policy = LowLevelPolicy(LowLevelConfig.from_preset("cpu-tiny", head=head))
+    policy = LowLevelPolicy(LowLevelConfig.from_preset("cpu-tiny", head=head, encoder=encoder))
     actions = primitive_actions(batch_size)
     policy.normalizer.fit(actions)
     batch = dict(obs_rgb=random_images(batch_size, 32, seed=1), goal_rgb=random_images(batch_size, 32, seed=2),
@@ -377,9 +390,10 @@ def test_normalizer_constant_dimension_and_clamping():
     assert far[0, 0] == pytest.approx(actions[:, 0].max().item()) and far[0, 1] == pytest.approx(0.1)
 
 
+@pytest.mark.parametrize("encoder", ["conv-keypoints", "cross-attention"])
 @pytest.mark.parametrize("head", ["gcbc", "dp"])
-def test_low_level_loss_falls(head):
-    policy, batch = fitted_policy(head)
+def test_low_level_loss_falls(head, encoder):
+    policy, batch = fitted_policy(head, encoder=encoder)
     infos = train(policy, batch, 40, policy.cfg.optim)
     assert infos[-1]["loss"] < 0.5 * infos[0]["loss"], (infos[0]["loss"], infos[-1]["loss"])
 
@@ -395,6 +409,46 @@ def test_act_returns_actions_in_the_data_range(head):
     low, high = batch["action"][:, positions].min(0).values, batch["action"][:, positions].max(0).values
     assert (action[:, positions] >= low - 1e-6).all() and (action[:, positions] <= high + 1e-6).all()
     assert (action[:, [2, 5]].abs() <= math.pi + 1e-6).all()
+
+
+def moved_squares(n: int, size: int = 32, side: int = 3, seed: int = 0):
+    """n (x_prev, x_cur, action) where a small square moves from one random place to another on a
+    textured background (both views show it); the action is pick = its old centre, place = its new
+    one, mapped linearly from pixels to a 0.4 m x 0.5 m workspace, yaw 0."""
+    g = torch.Generator().manual_seed(seed)
+    background = torch.randint(60, 120, (n, 2, 3, size, size), dtype=torch.uint8, generator=g)
+    prev, cur = background.clone(), background.clone()
+    corners = torch.randint(0, size - side, (n, 2, 2), generator=g)  # (sample, old/new, row/col)
+    for i in range(n):
+        for image, (r, c) in ((prev, corners[i, 0]), (cur, corners[i, 1])):
+            image[i, :, :, r:r + side, c:c + side] = torch.tensor([230, 200, 30], dtype=torch.uint8)[:, None, None]
+    centre = (corners.float() + (side - 1) / 2) / (size - 1)  # in [0, 1]
+    x, y = 0.3 + 0.4 * centre[..., 0], -0.25 + 0.5 * centre[..., 1]
+    action = torch.stack([x[:, 0], y[:, 0], torch.zeros(n), x[:, 1], y[:, 1], torch.zeros(n)], dim=1)
+    return prev, cur, action
+
+
+def test_conv_keypoint_head_learns_where_to_pick_and_place():
+    """The CPU presets' encoder localises the change: on held-out squares, the pick and place
+    positions it regresses are far closer than the mean action's."""
+    torch.manual_seed(0)
+    policy = LowLevelPolicy(LowLevelConfig.from_preset("cpu-tiny", encoder="conv-keypoints"))
+    prev, cur, action = moved_squares(256)
+    policy.normalizer.fit(action)
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(120):
+        idx = torch.randint(0, 256, (16,), generator=g)
+        loss, _ = policy(prev[idx], cur[idx], torch.zeros(16, dtype=torch.long), action[idx])
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    test_prev, test_cur, truth = moved_squares(64, seed=2)
+    got = policy.eval().act(test_prev, test_cur, torch.zeros(64, dtype=torch.long))
+    for dims in ([0, 1], [3, 4]):  # pick, place
+        error = (got[:, dims] - truth[:, dims]).norm(dim=1).mean()
+        mean_error = (action[:, dims].mean(0) - truth[:, dims]).norm(dim=1).mean()
+        assert error < 0.5 * mean_error, (dims, error.item(), mean_error.item())
 
 
 def test_low_level_end_effector_changes_the_action():

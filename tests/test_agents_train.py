@@ -88,7 +88,7 @@ def test_one_config_with_dotted_overrides_and_named_mismatches(dataset):
          "planner.attention_levels=false,true"]))
     assert (cfg.planner.guidance_scale, cfg.low_level.head, cfg.planner.optim.lr) == (3.0, "dp", 3e-4)
     assert cfg.planner.optim.warmup_steps == 10  # a nested override changes only its field
-    assert cfg.planner.prediction_type == "v_prediction" and cfg.alignment.optim.batch_size == 8
+    assert cfg.planner.prediction_type == "sample" and cfg.alignment.optim.batch_size == 8
     assert CoTDiffusionConfig.from_json(cfg.to_json()) == cfg
     # the part configs are the ones the modules use
     assert planner_module.PlannerConfig is PlannerConfig and low_level_module.LowLevelConfig is LowLevelConfig
@@ -234,6 +234,28 @@ def test_resume_gives_the_same_losses_as_an_uninterrupted_run(demos, tmp_path):
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)  # EMA copy included
 
 
+def test_a_stage_not_trained_yet_may_be_reconfigured_on_resume(demos, tmp_path):
+    run = tmp_path / "run"
+    run_train(demos, run, "--stage", "align", "--steps", 2)
+    aligned = load_file(str(run / "checkpoint" / "model.safetensors"))
+    # the head and the planner are not trained yet: their architecture may change; the head,
+    # which stands on neither, may come before the planner
+    run_train(demos, run, "--stage", "low-level", "--steps", 2, "--resume", "--low-level", "dp",
+              "--set", "low_level.encoder=cross-attention")
+    run_train(demos, run, "--stage", "planner", "--steps", 2, "--resume", "--low-level", "dp", "--set",
+              "low_level.encoder=cross-attention", "planner.target=image", "planner.layers_per_block=2")
+    policy = CoTDiffusionPolicy.from_pretrained(run / "policy")
+    assert policy.cfg.planner.target == "image" and policy.cfg.planner.layers_per_block == 2
+    assert (policy.cfg.low_level.head, policy.cfg.low_level.encoder) == ("dp", "cross-attention")
+    state = policy.state_dict()
+    assert all(torch.equal(state[k], v) for k, v in aligned.items() if k.startswith("alignment."))
+    # ... but not once trained
+    with pytest.raises(train.TrainError, match=r"(?s)does not match.*planner\.target: checkpoint 'image', "
+                                                r"requested 'residual'"):
+        run_train(demos, run, "--stage", "planner", "--steps", 3, "--resume", "--low-level", "dp", "--set",
+                  "low_level.encoder=cross-attention", "planner.layers_per_block=2")
+
+
 def test_bad_inputs_give_clear_errors(demos, tmp_path, monkeypatch):
     (tmp_path / "empty").mkdir()
     with pytest.raises(train.TrainError, match=r"--data .*empty.*no demonstration files"):
@@ -244,9 +266,14 @@ def test_bad_inputs_give_clear_errors(demos, tmp_path, monkeypatch):
         run_train(demos, run, "--stage", "low-level", "--steps", 2)
     with pytest.raises(train.TrainError, match=r"(?s)does not match.*low_level\.head: checkpoint 'gcbc', requested 'dp'"):
         run_train(demos, run, "--stage", "low-level", "--steps", 4, "--resume", "--low-level", "dp")
+    planner_run = tmp_path / "planner-run"
+    with pytest.warns(UserWarning, match="untrained alignment"):
+        run_train(demos, planner_run, "--stage", "planner", "--steps", 2)
     with pytest.raises(train.TrainError, match=r"(?s)2 field\(s\) differ.*planner\.layers_per_block.*planner\.p_uncond"):
-        run_train(demos, run, "--stage", "planner", "--steps", 2, "--resume", "--set", "planner.guidance_scale=3.0",
-                  "planner.p_uncond=0.2", "planner.layers_per_block=2")  # the guidance scale may change
+        run_train(demos, planner_run, "--stage", "planner", "--steps", 3, "--resume", "--set",
+                  "planner.guidance_scale=3.0", "planner.p_uncond=0.2", "planner.layers_per_block=2")
+    with pytest.raises(train.TrainError, match=r"cannot train align further \(0 steps\) after planner"):
+        run_train(demos, planner_run, "--stage", "align", "--steps", 2, "--resume")
     with pytest.raises(train.TrainError, match=r"invalid config: .*embed_dim differs.*planner\.embed_dim=64"):
         run_train(demos, tmp_path / "run1", "--steps", 1, "--set", "planner.embed_dim=64")
 
