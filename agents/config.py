@@ -408,11 +408,14 @@ class PlannerConfig(ConfigBase):
     blocks; the mid block, at the lowest resolution, always has one. `attention_heads` is the
     number of heads. §E.1 does not give the UNet's widths; the defaults are a common 128 px
     pixel-space choice. `prediction_type` is what the UNet predicts: "epsilon" (the noise, the
-    paper), "v_prediction" (the CPU presets: it learns far faster at small scale) or "sample".
+    paper), "v_prediction" (learns far faster than epsilon at small scale) or "sample" (x_0,
+    the CPU presets).
     `target` is what is diffused: "image", the subgoal x_i itself (the paper), or "residual",
     the change (x_i - x_{i-1}) / 2, which the sampler adds back to x_{i-1}; then the unchanged
     background is the easy zero target and not a copy the UNet must learn pixel for pixel
-    (the CPU presets; see `agents.planner`)."""
+    (the CPU presets; see `agents.planner`). `change_weight` w weights the loss at the pixels
+    that change between x_{i-1} and x_i by 1 + w (0: the paper's plain mean); at 64 px the moved
+    object is ~1 % of the pixels, so with w = 0 the loss barely sees it."""
 
     part: ClassVar[str] = "planner"
     num_views: int = 2
@@ -428,6 +431,7 @@ class PlannerConfig(ConfigBase):
     beta_schedule: str = "squaredcos_cap_v2"
     prediction_type: str = "epsilon"
     target: str = "image"
+    change_weight: float = 0.0
     p_uncond: float = 0.1
     guidance_scale: float = 2.0
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -454,6 +458,8 @@ class PlannerConfig(ConfigBase):
         self._one_of("beta_schedule", BETA_SCHEDULES)
         self._one_of("prediction_type", PREDICTION_TYPES)
         self._one_of("target", PLANNER_TARGETS)
+        if not self.change_weight >= 0:
+            self._fail("change_weight", f"must be >= 0, got {self.change_weight!r}")
         self._fraction("p_uncond")
         if self.guidance_scale < 1:
             self._fail("guidance_scale", f"must be >= 1, got {self.guidance_scale!r}")

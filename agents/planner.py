@@ -70,6 +70,10 @@ def make_lr_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimConfig) -> tor
                          num_training_steps=cfg.total_steps)
 
 
+# |x_i - x_{i-1}| (model range [-1, 1]) above which a pixel counts as changed: ~13 of 255 levels,
+# above the renderer's noise between two keyframes of the same scene.
+CHANGE_THRESHOLD = 0.1
+
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 
@@ -190,6 +194,17 @@ class VisualPlanner(nn.Module):
         """The image (model range) from a sampled target: the inverse of `to_target`."""
         return x if self.cfg.target == "image" else (x_cond + 2 * x).clamp(-1, 1)
 
+    def change_weights(self, x_target: torch.Tensor, x_cond: torch.Tensor) -> torch.Tensor | None:
+        """Per-pixel loss weights (B, 3V, H, W): 1 + `change_weight` where the target differs from
+        the condition (any colour of that view by more than `CHANGE_THRESHOLD`, model range), 1
+        elsewhere; None when `change_weight` is 0 (the paper's plain mean)."""
+        if self.cfg.change_weight == 0:
+            return None
+        b, c, h, w = x_target.shape
+        diff = (x_target - x_cond).abs().view(b, self.cfg.num_views, 3, h, w).amax(dim=2, keepdim=True)
+        changed = (diff > CHANGE_THRESHOLD).to(x_target.dtype)
+        return (1 + self.cfg.change_weight * changed).expand(b, self.cfg.num_views, 3, h, w).reshape(b, c, h, w)
+
     def predict(self, x_t: torch.Tensor, t: torch.Tensor, x_cond: torch.Tensor, hidden: torch.Tensor,
                 mask: torch.Tensor, direction: torch.Tensor) -> torch.Tensor:
         """The UNet's output (epsilon by default) for x_t at step t given x_cond, the encoded
@@ -210,6 +225,7 @@ class VisualPlanner(nn.Module):
         direction = direction.long()
         if direction.shape != (x0.shape[0],) or not bool(((direction == 0) | (direction == 1)).all()):
             raise ValueError(f"direction must be (B,) of 0 (forward) / 1 (backward), got {direction}")
+        weights = self.change_weights(x0, xc)
         x0 = self.to_target(x0, xc)
         b, device = x0.shape[0], x0.device
         noise = torch.randn(x0.shape, generator=generator, device=device)
@@ -225,7 +241,11 @@ class VisualPlanner(nn.Module):
             target = self.noise_scheduler.get_velocity(x0, noise, t)
         else:
             target = x0
-        per_sample = F.mse_loss(prediction, target, reduction="none").mean(dim=(1, 2, 3))
+        squared = F.mse_loss(prediction, target, reduction="none")
+        if weights is None:
+            per_sample = squared.mean(dim=(1, 2, 3))
+        else:
+            per_sample = (weights * squared).sum(dim=(1, 2, 3)) / weights.sum(dim=(1, 2, 3))
         loss = x0.new_zeros(())
         info = {"p_dropped": drop.float().mean().item()}
         for d, name in ((self.FORWARD, "loss_forward"), (self.BACKWARD, "loss_backward")):

@@ -153,28 +153,28 @@ def stage_seed(seed: int, stage: str, rank: int) -> int:
 class MetricsLog:
     """metrics.jsonl (and TensorBoard scalars when the package is installed), main process only."""
 
-    def __init__(self, run: Path, enabled: bool, keep: tuple[str, int] | None = None):
+    def __init__(self, run: Path, enabled: bool, keep: dict[str, int] | None = None):
         self.enabled = enabled
         self.path = run / "metrics.jsonl"
         self.writer = None
         if not enabled:
             return
         if keep is not None:
-            self._truncate(*keep)
+            self._truncate(keep)
         from torch.utils.tensorboard import SummaryWriter
 
         self.writer = SummaryWriter(str(run / "tensorboard"))
         self.fh = open(self.path, "a")
 
-    def _truncate(self, stage: str, step: int):
-        """On resume: drop records after the checkpoint (stage, step), which will be redone."""
+    def _truncate(self, progress: dict[str, int]):
+        """On resume: keep only the records the checkpoint holds ({stage: steps}); the rest, of any
+        stage (stages need not run in STAGES order), will be redone."""
         if not self.path.exists():
             return
         kept = []
         for line in self.path.read_text().splitlines():
             rec = json.loads(line)
-            s = STAGES.index(rec["stage"])
-            if s < STAGES.index(stage) or (s == STAGES.index(stage) and rec["step"] <= step):
+            if rec["step"] <= progress.get(rec["stage"], 0):
                 kept.append(line)
         self.path.write_text("".join(line + "\n" for line in kept))
 
@@ -320,8 +320,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--log-every", type=int, default=1, help="write metrics every N steps")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: 1 on CPU, torch's on GPU)")
     p.add_argument("--mixed-precision", default=None, choices=("no", "bf16", "fp16"),
-                   help="autocast the forward passes (default: accelerate's setting, normally no); bf16 runs "
-                        "on CPUs with AVX512-BF16/AMX too (the cpu-small planner step: 1.8x faster here)")
+                   help="autocast the forward passes (default: accelerate's setting, normally no); bf16 "
+                        "pays on CPUs with AVX512-BF16/AMX too (the cpu-small planner step: 1.8x faster on "
+                        "one), but is emulated and several times slower without them (a warning says so)")
     p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
     args = p.parse_args(argv)
     for name in ("steps", "batch_size", "save_every", "log_every", "threads"):
@@ -331,6 +332,16 @@ def parse_args(argv=None) -> argparse.Namespace:
     if args.workers < 0:
         p.error(f"--workers must be >= 0, got {args.workers}")
     return args
+
+
+def warn_if_bf16_is_emulated(accelerator: Accelerator):
+    """bf16 autocast on a CPU without AVX512-BF16 or AMX runs emulated, several times slower than
+    fp32 (measured: the cpu-small low-level step 6.8 s vs 0.92 s on an AVX2-only EPYC)."""
+    if accelerator.device.type != "cpu" or accelerator.mixed_precision != "bf16":
+        return
+    if not (torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()):
+        print("warning: --mixed-precision bf16 on a CPU without AVX512-BF16 or AMX is emulated and several "
+              "times slower than fp32 here; use --mixed-precision no", file=sys.stderr, flush=True)
 
 
 def main(argv=None) -> dict[str, Any]:
@@ -343,6 +354,7 @@ def main(argv=None) -> dict[str, Any]:
         torch.set_num_threads(args.threads)
     elif accelerator.device.type == "cpu":
         torch.set_num_threads(1)
+    warn_if_bf16_is_emulated(accelerator)
     stages = list(STAGES) if args.stage == "all" else [args.stage]
     run: Path = args.out
     try:
@@ -400,7 +412,7 @@ def main(argv=None) -> dict[str, Any]:
         run.mkdir(parents=True, exist_ok=True)
         cfg.save(run / "config.json")
         write_data_manifest(run, args.data, dataset)
-    log = MetricsLog(run, accelerator.is_main_process, (state["stage"], state["step"]) if state else None)
+    log = MetricsLog(run, accelerator.is_main_process, progress if state is not None else None)
     summary: dict[str, Any] = {"run": str(run)}
     try:
         for stage in stages:

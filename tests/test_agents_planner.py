@@ -296,6 +296,30 @@ def test_overfit_one_pair_residual_x0():
         assert got < 0.5 * baseline, (sampler, got, baseline)
 
 
+def test_change_weight_weights_the_pixels_that_change(monkeypatch):
+    """`change_weight` w: the moved square's old and new pixels (both views) weigh 1 + w, the rest 1;
+    with a model that predicts r = 0 the loss is the weighted mean of r^2."""
+    x_prev, x_next = scene(32, 4, 4, 5), scene(32, 18, 20, 5)
+    tokens, mask = condition(PlannerConfig.from_preset("cpu-tiny"), 1)
+    losses = {}
+    for w in (0.0, 9.0):
+        cfg = PlannerConfig.from_preset("cpu-tiny", prediction_type="sample", target="residual", change_weight=w)
+        model = VisualPlanner(cfg)
+        monkeypatch.setattr(model, "predict", lambda x_t, *rest: torch.zeros_like(x_t))
+        losses[w], _ = model(x_prev, x_next, tokens, mask, torch.zeros(1, dtype=torch.long))
+    weights = VisualPlanner(cfg).change_weights(images_to_model(x_next), images_to_model(x_prev))
+    changed = weights[0] > 1
+    assert set(weights.unique().tolist()) == {1.0, 10.0}
+    assert changed.sum().item() == 2 * 2 * 25 * 3           # 2 views x (old + new place) x 5x5 px x 3 colours
+    assert changed[:3, 4, 4].all() and changed[:3, 18, 20].all() and not changed[:3, 0, 0].any()
+    residual_sq = ((images_to_model(x_next) - images_to_model(x_prev)) / 2).pow(2)
+    assert losses[0.0].item() == pytest.approx(residual_sq.mean().item(), rel=1e-5)
+    assert losses[9.0].item() == pytest.approx((weights * residual_sq).sum().item() / weights.sum().item(), rel=1e-5)
+    assert losses[9.0] > 5 * losses[0.0]
+    with pytest.raises(ValueError, match="change_weight"):
+        PlannerConfig.from_preset("cpu-tiny", change_weight=-1.0)
+
+
 @pytest.mark.slow
 def test_overfit_one_pair_epsilon():
     """The default parameterisation (epsilon), sampled as the paper does (DDIM 50), at 16 px: at

@@ -242,8 +242,15 @@ def test_a_stage_not_trained_yet_may_be_reconfigured_on_resume(demos, tmp_path):
     # which stands on neither, may come before the planner
     run_train(demos, run, "--stage", "low-level", "--steps", 2, "--resume", "--low-level", "dp",
               "--set", "low_level.encoder=cross-attention")
+    # a planner run cut off before its first checkpoint left records; the resume redoes them once
+    with (run / "metrics.jsonl").open("a") as fh:
+        fh.write(json.dumps({"stage": "planner", "step": 1, "loss": -1.0}) + "\n")
     run_train(demos, run, "--stage", "planner", "--steps", 2, "--resume", "--low-level", "dp", "--set",
               "low_level.encoder=cross-attention", "planner.target=image", "planner.layers_per_block=2")
+    records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [(r["stage"], r["step"]) for r in records] == [("align", 1), ("align", 2), ("low-level", 1),
+                                                          ("low-level", 2), ("planner", 1), ("planner", 2)]
+    assert all(r["loss"] >= 0 for r in records)
     policy = CoTDiffusionPolicy.from_pretrained(run / "policy")
     assert policy.cfg.planner.target == "image" and policy.cfg.planner.layers_per_block == 2
     assert (policy.cfg.low_level.head, policy.cfg.low_level.encoder) == ("dp", "cross-attention")
@@ -311,3 +318,15 @@ def test_cli_runs_every_stage_end_to_end(demos, tmp_path, dataset):
     again = run_train(demos, run, "--stage", "all", "--steps", 2, "--batch-size", 2, "--low-level", "dp",
                       "--resume", "--set", "inference.sampling_steps=2")
     assert all(again[s].get("skipped") for s in ("align", "planner", "low-level"))
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_bf16_on_a_cpu_without_native_bf16_is_warned_about(monkeypatch, capsys, native):
+    from types import SimpleNamespace
+
+    from agents.train import warn_if_bf16_is_emulated
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: native)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    for precision in ("bf16", "no"):
+        warn_if_bf16_is_emulated(SimpleNamespace(device=torch.device("cpu"), mixed_precision=precision))
+    assert ("emulated" in capsys.readouterr().err) == (not native)
