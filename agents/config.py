@@ -415,7 +415,7 @@ class PlannerConfig(ConfigBase):
     background is the easy zero target and not a copy the UNet must learn pixel for pixel
     (the CPU presets; see `agents.planner`). `change_weight` w weights the loss at the pixels
     that change between x_{i-1} and x_i by 1 + w (0: the paper's plain mean); at 64 px the moved
-    object is ~1 % of the pixels, so with w = 0 the loss barely sees it."""
+    object is 0.7 % of the pixels, so with w = 0 the loss barely sees it."""
 
     part: ClassVar[str] = "planner"
     num_views: int = 2
