@@ -28,7 +28,12 @@ keeps them all): the planner diffuses the change x_i - x_(i-1) (`target="residua
 predicts x_0 (`prediction_type="sample"`): on the cpu-small pick-in-order data, 200 steps give
 subgoals at MSE 0.0005 against the true keyframe, where the paper's image target with
 v-prediction gives 0.017 (residual with v: 0.044); epsilon learns slower still (a one-pair
-overfit needs ~800 steps where v needs ~120). The low-level head uses the early-fusion
+overfit needs ~800 steps where v needs ~120). The cpu-small planner also starts its last
+convolution at zero (`zero_init_output`: the untrained planner is the copy of x_(i-1)), weighs
+the changed pixels by `change_weight=100` and trains at lr 1e-3, batch 8: with lr 2e-4, batch 16,
+w = 10 and a random last layer, 800 steps left its loss at 0.97x the loss of predicting
+x_i = x_(i-1) (`loss_copy` in the metrics: nothing learnt); with zero-init and lr 1e-3, 257 steps
+reach 0.61x (w = 10) and 0.49x (w = 100). The low-level head uses the early-fusion
 `encoder="conv-keypoints"`: after 600 steps its pick and place positions are 2.4 / 2.8 cm off
 on held-out seeds, where the cross-attention head still predicted the mean action (18 cm).
 
@@ -415,7 +420,9 @@ class PlannerConfig(ConfigBase):
     background is the easy zero target and not a copy the UNet must learn pixel for pixel
     (the CPU presets; see `agents.planner`). `change_weight` w weights the loss at the pixels
     that change between x_{i-1} and x_i by 1 + w (0: the paper's plain mean); at 64 px the moved
-    object is 0.7 % of the pixels, so with w = 0 the loss barely sees it."""
+    object is 0.7 % of the pixels, so with w = 0 the loss barely sees it. `zero_init_output`
+    starts the UNet's last convolution at zero, so that an untrained residual planner is exactly
+    "copy x_{i-1}" and training spends itself on the pixels that change."""
 
     part: ClassVar[str] = "planner"
     num_views: int = 2
@@ -432,6 +439,7 @@ class PlannerConfig(ConfigBase):
     prediction_type: str = "epsilon"
     target: str = "image"
     change_weight: float = 0.0
+    zero_init_output: bool = False
     p_uncond: float = 0.1
     guidance_scale: float = 2.0
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -623,8 +631,8 @@ def _merge(*layers: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
     return out
 
 
-# CPU presets keep attention at <= 16x16 feature maps (DESIGN §2) and use v-prediction (see the
-# module docstring).
+# CPU presets keep attention at <= 16x16 feature maps (DESIGN §2); their planner and low-level
+# departures from the paper are measured in the module docstring.
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "cpu-tiny": _merge(_dims(32), {
         "object_encoder": {"crop_size": 16, "patch_size": 8, "vit_width": 32, "vit_layers": 1, "vit_heads": 2,
@@ -666,8 +674,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "planner": dict(
             image_size=64, block_out_channels=(32, 64, 128), attention_levels=(False, False, True),
             layers_per_block=1, cross_attention_dim=128, attention_heads=4, norm_num_groups=16,
-            prediction_type="sample", target="residual",
-            optim=dict(lr=2e-4, warmup_steps=200, total_steps=20_000, batch_size=16),
+            prediction_type="sample", target="residual", zero_init_output=True, change_weight=100.0,
+            optim=dict(lr=1e-3, warmup_steps=50, total_steps=20_000, batch_size=8),
         ),
         "low_level": dict(
             encoder="conv-keypoints",

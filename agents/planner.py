@@ -160,6 +160,9 @@ class VisualPlanner(nn.Module):
             norm_num_groups=cfg.norm_num_groups,
             num_class_embeds=2,
         )
+        if cfg.zero_init_output:
+            nn.init.zeros_(self.unet.conv_out.weight)
+            nn.init.zeros_(self.unet.conv_out.bias)
         self.cond_proj = nn.Linear(cfg.embed_dim, cfg.cross_attention_dim)
         self.null_token = nn.Parameter(torch.randn(cfg.cross_attention_dim) * 0.02)
         self.noise_scheduler = DDPMScheduler(num_train_timesteps=cfg.num_train_timesteps,
@@ -215,8 +218,10 @@ class VisualPlanner(nn.Module):
     def forward(self, x_cond: torch.Tensor, x_target: torch.Tensor, cond_tokens: torch.Tensor,
                 cond_mask: torch.Tensor, direction: torch.Tensor, generator: torch.Generator | None = None):
         """L_phi on a batch: the denoising MSE (on epsilon by default), averaged within each direction
-        present and summed over directions (the reference's forward + backward generation terms). The condition is dropped
-        with probability `p_uncond` in training mode only. Returns (loss, info)."""
+        present and summed over directions (the reference's forward + backward generation terms).
+        The condition is dropped with probability `p_uncond` in training mode only. Returns
+        (loss, info); with `prediction_type="sample"` info["loss_copy"] is the same loss for the
+        prediction "x_i = x_{i-1}", the level of a planner that has learned nothing."""
         x0 = images_to_model(x_target)
         xc = images_to_model(x_cond)
         if xc.shape != x0.shape or x0.shape[1] != 3 * self.cfg.num_views or x0.shape[-1] != self.cfg.image_size:
@@ -241,19 +246,27 @@ class VisualPlanner(nn.Module):
             target = self.noise_scheduler.get_velocity(x0, noise, t)
         else:
             target = x0
-        squared = F.mse_loss(prediction, target, reduction="none")
-        if weights is None:
-            per_sample = squared.mean(dim=(1, 2, 3))
-        else:
-            per_sample = (weights * squared).sum(dim=(1, 2, 3)) / weights.sum(dim=(1, 2, 3))
-        loss = x0.new_zeros(())
+
+        def per_sample(pred: torch.Tensor) -> torch.Tensor:
+            squared = F.mse_loss(pred, target, reduction="none")
+            if weights is None:
+                return squared.mean(dim=(1, 2, 3))
+            return (weights * squared).sum(dim=(1, 2, 3)) / weights.sum(dim=(1, 2, 3))
+
+        def over_directions(values: torch.Tensor) -> torch.Tensor:
+            return sum(values[direction == d].mean() for d in (self.FORWARD, self.BACKWARD) if (direction == d).any())
+
+        losses = per_sample(prediction)
+        loss = over_directions(losses)
         info = {"p_dropped": drop.float().mean().item()}
         for d, name in ((self.FORWARD, "loss_forward"), (self.BACKWARD, "loss_backward")):
-            rows = direction == d
-            if rows.any():
-                term = per_sample[rows].mean()
-                loss = loss + term
-                info[name] = term.item()
+            if (direction == d).any():
+                info[name] = losses[direction == d].mean().item()
+        if self.cfg.prediction_type == "sample":
+            # The same loss for the prediction x_i = x_{i-1}: a planner that has learned nothing
+            # but the copy sits at this level, whatever the weighting.
+            with torch.no_grad():
+                info["loss_copy"] = over_directions(per_sample(self.to_target(xc, xc))).item()
         info["loss"] = loss.item()
         return loss, info
 

@@ -45,6 +45,12 @@ What is measured, exactly:
   also sees the others' changes; when an object's old and new footprints overlap, even the true
   x_i scores > 0 (only the part outside the old footprint is seen). `placement_floor_*` in the
   run facts is x_i's own score: the estimator's floor on these samples.
+- Condition effect (run facts, `condition_effect`): how much the planner's prediction depends on
+  its cross-attention condition. For each sample, the acting planner's first prediction of the
+  sampling loop (t = T-1, from the sample's seeded x_T, forward direction) with the prompt
+  tokens + z_align and with the null condition of classifier-free guidance; the effect is
+  sum |cond - null| / sum |cond| over all samples and pixels. Near 0, the subgoal is drawn from
+  x_{i-1} alone: the planner cannot know which object goes where.
 - FID (only with --fid-weights, a local torchvision Inception-v3 state dict; needs torchvision):
   the Fréchet distance between Gaussians fitted to the 2048-d pool features of the generated
   and of the true x_i, every view of every sample one image (`eval.image_metrics`). With few
@@ -78,6 +84,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from agents.planner import images_to_model
 from agents.policy import CoTDiffusionPolicy
 from agents.samplers import SAMPLERS, sample
 from cotd_maniskill.dataset import KeyframeDataset, residual_mask
@@ -169,18 +176,44 @@ def acting_planner(policy: CoTDiffusionPolicy):
     return policy.planner_ema.module if policy.cfg.inference.use_ema else policy.planner
 
 
+def sample_condition(policy: CoTDiffusionPolicy, s: dict[str, Any]):
+    """(the observation x_{i-1} as `act` builds it, prompt tokens + z_align, their mask) of sample `s`."""
+    o0, o = policy._observation(observation(s, "0")), policy._observation(observation(s, "prev"))
+    cond, cond_mask = policy.frozen_condition(o0["rgb"], o0["seg"], o["rgb"], o["seg"], o["end_effector"],
+                                              [s["prompt"]], o["object_ids"])
+    return o, cond, cond_mask
+
+
 @torch.no_grad()
 def next_subgoal(policy: CoTDiffusionPolicy, s: dict[str, Any], sampler: str, steps: int, seed: int) -> torch.Tensor:
     """The subgoal the policy generates from x_{i-1} of sample `s` (uint8 (V, 3, H, W), on the
     policy's device), the noise generator seeded with `seed`."""
     cfg = policy.cfg
-    o0, o = policy._observation(observation(s, "0")), policy._observation(observation(s, "prev"))
-    cond, cond_mask = policy.frozen_condition(o0["rgb"], o0["seg"], o["rgb"], o["seg"], o["end_effector"],
-                                              [s["prompt"]], o["object_ids"])
+    o, cond, cond_mask = sample_condition(policy, s)
     generator = torch.Generator(device=policy.device).manual_seed(int(seed))
     out = sample(acting_planner(policy), o["rgb"], cond, cond_mask, sampler=sampler, steps=steps,
                  guidance_scale=cfg.planner.guidance_scale, generator=generator)
     return out[0]
+
+
+@torch.no_grad()
+def condition_effect(policy: CoTDiffusionPolicy, s: dict[str, Any], seed: int) -> tuple[float, float]:
+    """(mean |E(x_T, cond) - E(x_T, null)|, mean |E(x_T, cond)|): the planner's first prediction
+    of the next subgoal from x_{i-1} of sample `s` at t = T-1 from the seeded noise x_T, with the
+    prompt tokens + z_align and with the null condition (what classifier-free guidance drops)."""
+    planner = acting_planner(policy)
+    o, cond, cond_mask = sample_condition(policy, s)
+    device = policy.device
+    xc = images_to_model(o["rgb"]).to(device)
+    generator = torch.Generator(device=device).manual_seed(int(seed))
+    x_t = torch.randn(xc.shape, generator=generator, device=device)
+    t = torch.tensor([planner.cfg.num_train_timesteps - 1], device=device)
+    direction = torch.full((1,), planner.FORWARD, dtype=torch.long, device=device)
+    hidden, mask = planner.encode_condition(cond, cond_mask)
+    null, null_mask = planner.encode_condition(cond, cond_mask, drop=torch.ones(1, dtype=torch.bool, device=device))
+    with_cond = planner.predict(x_t, t, xc, hidden, mask, direction)
+    without = planner.predict(x_t, t, xc, null, null_mask, direction)
+    return (with_cond - without).abs().mean().item(), with_cond.abs().mean().item()
 
 
 def _sync(device: torch.device) -> None:
@@ -296,7 +329,7 @@ def evaluate(setup: Setup, progress: bool = True,
     keep_images = setup.inception is not None or setup.clip is not None
     stats = {n: {"latency": [], "mse": [], "psnr": [], "ssim": [], "placement_px": []} for n in names}
     generated: dict[str, list[torch.Tensor]] = {n: [] for n in names}
-    truths, texts, floor_px = [], [], []
+    truths, texts, floor_px, effects, magnitudes = [], [], [], [], []
     pick = set(setup.indices[j] for j in sample_indices(len(setup.indices), sheet_samples))
     sheet = []
 
@@ -328,6 +361,9 @@ def evaluate(setup: Setup, progress: bool = True,
             truths.append(s["x_cur"])
             texts.append(prompt_words(s))
         score(COPY, s["x_prev"], s, moved)
+        effect, magnitude = condition_effect(policy, s, setup.seed + idx)
+        effects.append(effect)
+        magnitudes.append(magnitude)
         shown = {}
         for st in setup.settings:
             _sync(policy.device)
@@ -381,6 +417,7 @@ def evaluate(setup: Setup, progress: bool = True,
         "image_size": cfg.data.image_size, "views": views, "torch_threads": torch.get_num_threads(),
         "device": str(policy.device), "seed": setup.seed, "seed_rule": "seed + dataset index, per subgoal",
         "residual_threshold": threshold, "top_metres_per_pixel": mpp, "reference": ref,
+        "condition_effect": sum(effects) / sum(magnitudes) if sum(magnitudes) > 0 else None,
         "placement_floor_px": floor, "placement_floor_m": floor * mpp if floor is not None and mpp else None,
         "fid_weights": setup.fid_weights, "clip": setup.clip_path, "clip_score_true": clip_true,
         "torch": torch.__version__,
@@ -419,6 +456,9 @@ def describe(facts: dict[str, Any]) -> str:
              f"placement = top-view centroid of the moved objects, {mpp:.5f} m/px; the true x_i scores "
              f"{_fmt(floor, '.2f')} px (the estimator's floor)")
     clip = "" if facts["clip_score_true"] is None else f" CLIPScore of the true x_i: {facts['clip_score_true']:.2f}."
+    effect = facts.get("condition_effect")
+    clip += "" if effect is None else (f" Condition effect on the planner's first prediction: {effect:.3f} "
+                                       f"(0: prompt and z_align are ignored).")
     return (f"Next subgoal from x_(i-1): policy {facts['policy']}, {facts['samples']} samples, guidance "
             f"{facts['guidance_scale']}, {'EMA' if facts['use_ema'] else 'raw'} planner, {facts['image_size']} px x "
             f"{len(facts['views'])} views ({', '.join(facts['views'])}), {facts['torch_threads']} torch threads on "

@@ -306,7 +306,8 @@ def test_change_weight_weights_the_pixels_that_change(monkeypatch):
         cfg = PlannerConfig.from_preset("cpu-tiny", prediction_type="sample", target="residual", change_weight=w)
         model = VisualPlanner(cfg)
         monkeypatch.setattr(model, "predict", lambda x_t, *rest: torch.zeros_like(x_t))
-        losses[w], _ = model(x_prev, x_next, tokens, mask, torch.zeros(1, dtype=torch.long))
+        losses[w], info = model(x_prev, x_next, tokens, mask, torch.zeros(1, dtype=torch.long))
+        assert info["loss_copy"] == pytest.approx(losses[w].item(), rel=1e-6)   # r = 0 is the copy
     weights = VisualPlanner(cfg).change_weights(images_to_model(x_next), images_to_model(x_prev))
     changed = weights[0] > 1
     assert set(weights.unique().tolist()) == {1.0, 10.0}
@@ -318,6 +319,38 @@ def test_change_weight_weights_the_pixels_that_change(monkeypatch):
     assert losses[9.0] > 5 * losses[0.0]
     with pytest.raises(ValueError, match="change_weight"):
         PlannerConfig.from_preset("cpu-tiny", change_weight=-1.0)
+
+
+def test_zero_init_output_starts_as_the_copy_baseline_and_still_learns():
+    """`zero_init_output`: an untrained residual planner samples x_(i-1) exactly; one AdamW step
+    moves it off zero (the last convolution gets a gradient), and training then beats the copy."""
+    x_prev, x_next = scene(16, 1, 1, 6), scene(16, 9, 9, 6)
+    tokens, mask = condition(PlannerConfig.from_preset("cpu-tiny"), 1)
+    outputs = {}
+    for zero_init in (False, True):
+        cfg = PlannerConfig.from_preset("cpu-tiny", image_size=16, prediction_type="sample", target="residual",
+                                        zero_init_output=zero_init)
+        torch.manual_seed(0)
+        outputs[zero_init] = sample(VisualPlanner(cfg), x_prev, tokens, mask, sampler="ddim", steps=4,
+                                    generator=torch.Generator().manual_seed(1))
+    assert torch.equal(outputs[True], x_prev)
+    assert not torch.equal(outputs[False], x_prev)
+
+    torch.manual_seed(0)
+    planner = VisualPlanner(cfg)
+    optim = OptimConfig(lr=3e-3, warmup_steps=10, total_steps=120, batch_size=16)
+    b = optim.batch_size
+    batch = dict(x_cond=x_prev.expand(b, -1, -1, -1, -1), x_target=x_next.expand(b, -1, -1, -1, -1),
+                 cond_tokens=tokens.expand(b, -1, -1), cond_mask=mask.expand(b, -1),
+                 direction=torch.zeros(b, dtype=torch.long))
+    first = train(planner, batch, 2, optim)[0]
+    assert first["loss"] == pytest.approx(first["loss_copy"], rel=1e-6)
+    assert planner.unet.conv_out.weight.abs().sum() > 0
+    last = train(planner, batch, 118, optim, seed=None)[-20:]
+    assert sum(i["loss"] for i in last) < 0.5 * sum(i["loss_copy"] for i in last)
+    planner.eval()
+    got = sample(planner, x_prev, tokens, mask, sampler="ddim", steps=10, generator=torch.Generator().manual_seed(1))
+    assert mse(got, x_next) < 0.5 * mse(x_prev, x_next)
 
 
 @pytest.mark.slow

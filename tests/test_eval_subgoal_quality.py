@@ -283,6 +283,24 @@ def test_condition_is_the_closed_loops(trained):
     assert not torch.equal(a, sq.next_subgoal(policy, s, "ddim", 2, seed=4))
 
 
+def test_condition_effect_is_zero_for_a_planner_blind_to_its_condition(trained):
+    """The condition effect compares the planner's first prediction with and without prompt + z_align:
+    > 0 for the trained planner; exactly 0 once the condition and the null token are both zero."""
+    data, policy_dir = trained
+    policy = CoTDiffusionPolicy.from_pretrained(policy_dir)
+    s = KeyframeDataset(str(data))[0]
+    effect, magnitude = sq.condition_effect(policy, s, seed=3)
+    assert effect > 1e-4 * magnitude and magnitude > 0
+    assert sq.condition_effect(policy, s, seed=3) == (effect, magnitude)
+    planner = sq.acting_planner(policy)
+    with torch.no_grad():
+        planner.cond_proj.weight.zero_()
+        planner.cond_proj.bias.zero_()
+        planner.null_token.zero_()
+    blind, magnitude = sq.condition_effect(policy, s, seed=3)
+    assert blind == 0.0 and magnitude > 0
+
+
 def test_cli_writes_the_report(trained, clip_dir, tmp_path, capsys):
     data, policy = trained
     out = tmp_path / "report"
@@ -300,6 +318,7 @@ def test_cli_writes_the_report(trained, clip_dir, tmp_path, capsys):
     assert facts["device"] == "cpu" and facts["policy"] == str(policy)
     assert facts["top_metres_per_pixel"] == pytest.approx(top_metres_per_pixel(32))
     assert facts["placement_floor_px"] is not None and 0 <= facts["clip_score_true"] <= 100
+    assert facts["condition_effect"] > 0
     copy, ddim50, *rest = report["rows"]
     assert copy["latency_mean_s"] is None and copy["sampler"] == "copy"
     assert ddim50["latency_ratio"] == pytest.approx(1.0)
