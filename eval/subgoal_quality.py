@@ -455,15 +455,16 @@ def describe(facts: dict[str, Any]) -> str:
     place = ("no top view: no placement error" if mpp is None else
              f"placement = top-view centroid of the moved objects, {mpp:.5f} m/px; the true x_i scores "
              f"{_fmt(floor, '.2f')} px (the estimator's floor)")
-    clip = "" if facts["clip_score_true"] is None else f" CLIPScore of the true x_i: {facts['clip_score_true']:.2f}."
     effect = facts.get("condition_effect")
-    clip += "" if effect is None else (f" Condition effect on the planner's first prediction: {effect:.3f} "
-                                       f"(0: prompt and z_align are ignored).")
+    extras = "" if effect is None else (f" Condition effect on the planner's first prediction: {effect:.3f} "
+                                        f"(0: prompt and z_align are ignored).")
+    if facts["clip_score_true"] is not None:
+        extras += f" CLIPScore of the true x_i: {facts['clip_score_true']:.2f}."
     return (f"Next subgoal from x_(i-1): policy {facts['policy']}, {facts['samples']} samples, guidance "
             f"{facts['guidance_scale']}, {'EMA' if facts['use_ema'] else 'raw'} planner, {facts['image_size']} px x "
             f"{len(facts['views'])} views ({', '.join(facts['views'])}), {facts['torch_threads']} torch threads on "
             f"{facts['device']}, noise seed {facts['seed']} + sample index.\n"
-            f"Pixels in [0, 1]; SSIM gaussian 11x11, sigma 1.5; {place}.{clip}")
+            f"Pixels in [0, 1]; SSIM gaussian 11x11, sigma 1.5; {place}.{extras}")
 
 
 def contact_sheet(sheet: list[dict[str, Any]], names: Sequence[str], views: Sequence[str], path: Path,
