@@ -253,20 +253,19 @@ class VisualPlanner(nn.Module):
                 return squared.mean(dim=(1, 2, 3))
             return (weights * squared).sum(dim=(1, 2, 3)) / weights.sum(dim=(1, 2, 3))
 
-        def over_directions(values: torch.Tensor) -> torch.Tensor:
-            return sum(values[direction == d].mean() for d in (self.FORWARD, self.BACKWARD) if (direction == d).any())
+        def per_direction(values: torch.Tensor) -> dict[str, torch.Tensor]:
+            return {name: values[direction == d].mean()
+                    for d, name in ((self.FORWARD, "loss_forward"), (self.BACKWARD, "loss_backward"))
+                    if (direction == d).any()}
 
-        losses = per_sample(prediction)
-        loss = over_directions(losses)
-        info = {"p_dropped": drop.float().mean().item()}
-        for d, name in ((self.FORWARD, "loss_forward"), (self.BACKWARD, "loss_backward")):
-            if (direction == d).any():
-                info[name] = losses[direction == d].mean().item()
+        terms = per_direction(per_sample(prediction))
+        loss = sum(terms.values())
+        info = {"p_dropped": drop.float().mean().item(), **{name: term.item() for name, term in terms.items()}}
         if self.cfg.prediction_type == "sample":
             # The same loss for the prediction x_i = x_{i-1}: a planner that has learned nothing
             # but the copy sits at this level, whatever the weighting.
             with torch.no_grad():
-                info["loss_copy"] = over_directions(per_sample(self.to_target(xc, xc))).item()
+                info["loss_copy"] = sum(per_direction(per_sample(self.to_target(xc, xc))).values()).item()
         info["loss"] = loss.item()
         return loss, info
 
