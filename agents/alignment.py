@@ -7,7 +7,10 @@ done / progress head on z_align, so that a closed loop knows when the chain is f
 - `MaskDecoder(z_align) -> logits (B, V, H, W)` of the residual mask to the next keyframe;
 - `ProgressHead(z_align) -> (done_logit (B,), progress (B,) in [0, 1])`;
 - `AlignmentModel`: encoder + S + both heads; `forward(batch) -> (loss, info)` is the
-  pre-training step on `cotd_maniskill.dataset.KeyframeDataset` batches.
+  pre-training step on `cotd_maniskill.dataset.KeyframeDataset` batches. Its info has two
+  checks that the stage learns from the scene: `mask_loss_blind` (the loss of the best map
+  that ignores z_align, on this batch: `mask_loss` must fall below it) and `z_spread` (the std
+  of z_align across the batch over its RMS: near 0, z_align is the same for every sample).
 """
 
 from __future__ import annotations
@@ -135,6 +138,15 @@ class MaskDecoder(nn.Module):
         pos_weight = torch.tensor(self.cfg.pos_weight, device=logits.device)
         return F.binary_cross_entropy_with_logits(logits, target.float(), pos_weight=pos_weight)
 
+    def blind_loss(self, target: torch.Tensor) -> torch.Tensor:
+        """The loss of the best sample-blind map for this batch: per pixel the constant that
+        minimises the weighted BCE, p = w m / (w m + 1 - m) for the batch's changed share m.
+        A decoder whose loss is not below it has learnt nothing from z_align."""
+        share = target.float().mean(0, keepdim=True)
+        w = self.cfg.pos_weight
+        p = (w * share / (w * share + 1 - share)).clamp(1e-6, 1 - 1e-6)
+        return self.loss(torch.logit(p).expand_as(target), target)
+
 
 class ProgressHead(nn.Module):
     """z_align -> (done_logit (B,), progress (B,) in [0, 1]): whether x_i is the chain's last
@@ -207,14 +219,19 @@ class AlignmentModel(nn.Module):
                                              "seg_next", "residual_mask", "is_last", "step", "horizon",
                                              "end_effector")}
         b = t["x0"].shape[0]
-        object_ids = [list(o) for o in batch["objects"]] * 2 if "objects" in batch else None
+        object_ids = [list(o) for o in batch["objects"]] if "objects" in batch else None
 
         def both(prev, cur):  # the two streams as one batch of 2B: [x_{i-1} ..., x_i ...]
             return torch.cat([prev, cur])
 
-        z, _, _ = self.align(both(t["x0"], t["x0"]), both(t["seg0"], t["seg0"]), both(t["x_prev"], t["x_cur"]),
-                             both(t["seg_prev"], t["seg_cur"]), both(t["end_effector"], t["end_effector"]),
-                             list(batch["prompt"]) * 2, object_ids)
+        # the prompt and x_0 are the same in both streams: encoded once, repeated
+        prompt, prompt_mask = self.encoder.encode_prompt(list(batch["prompt"]))
+        obs0, obs0_mask = self.encoder.encode_observation(t["x0"], t["seg0"], t["end_effector"], object_ids)
+        obs, obs_mask = self.encoder.encode_observation(
+            both(t["x_prev"], t["x_cur"]), both(t["seg_prev"], t["seg_cur"]), both(t["end_effector"], t["end_effector"]),
+            None if object_ids is None else object_ids * 2)
+        z = self.alignment(obs0.repeat(2, 1, 1), obs0_mask.repeat(2, 1), obs, obs_mask, prompt.repeat(2, 1, 1),
+                           prompt_mask.repeat(2, 1))
         next_mask = _residual(t["x_cur"], t["x_next"], t["seg_cur"], t["seg_next"], residual_threshold)
         next_mask &= ~t["is_last"].view(-1, 1, 1, 1)
         mask_target = both(t["residual_mask"], next_mask)
@@ -226,8 +243,13 @@ class AlignmentModel(nn.Module):
         done_logit, progress = self.progress_head(z)
         progress_loss = self.progress_head.loss(done_logit, progress, done_target, progress_target)
         loss = mask_loss + self.progress_head.cfg.loss_weight * progress_loss
-        info = {"loss": loss.item(), "mask_loss": mask_loss.item(), "progress_loss": progress_loss.item(),
-                "done_acc": ((done_logit > 0) == done_target).float().mean().item(), "batch": 2 * b}
+        with torch.no_grad():
+            blind = self.mask_decoder.blind_loss(mask_target).item()
+            spread = (z.std(0).mean() / z.pow(2).mean().sqrt().clamp_min(1e-12)).item()
+        info = {"loss": loss.item(), "mask_loss": mask_loss.item(), "mask_loss_blind": blind,
+                "progress_loss": progress_loss.item(),
+                "done_acc": ((done_logit > 0) == done_target).float().mean().item(), "z_spread": spread,
+                "batch": 2 * b}
         return loss, info
 
     def save_pretrained(self, path: str | os.PathLike) -> Path:

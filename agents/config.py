@@ -36,6 +36,9 @@ x_i = x_(i-1) (`loss_copy` in the metrics: nothing learnt); with zero-init and l
 reach 0.61x (w = 10) and 0.49x (w = 100). The low-level head uses the early-fusion
 `encoder="conv-keypoints"`: after 600 steps its pick and place positions are 2.4 / 2.8 cm off
 on held-out seeds, where the cross-attention head still predicted the mean action (18 cm).
+cpu-small's object encoder adds Fourier features of the bounding box (`bbox_fourier_bands=6`):
+a mask decoder fed the dragged object's observation token then learns its position 5-15x
+better in R^2 over the same 1200 steps (see `ObjectEncoderConfig`).
 
     cfg = CoTDiffusionConfig.from_preset("cpu-tiny", **{"planner.guidance_scale": 3.0},
                                          low_level={"head": "dp"})
@@ -267,10 +270,16 @@ class ObjectEncoderConfig(ConfigBase):
     vit_layers: int = 4
     vit_heads: int = 24
     bbox_dim: int = 768  # width and output of the 2-layer bounding-box MLP
+    # > 0: the box MLP also sees sin / cos of 2^k * pi * each box coordinate, k < bbox_fourier_bands
+    # (0: the raw box alone, VIMA's encoder). cpu-small uses 6: with them a decoder fed the dragged
+    # object's token reaches held-out position R^2 0.37 / 0.46 (x / y) in 1200 steps, without 0.08 / 0.03
+    bbox_fourier_bands: int = 0
 
     def validate(self):
         self._positive("embed_dim", "num_views", "crop_size", "patch_size", "vit_width", "vit_layers",
                        "vit_heads", "bbox_dim")
+        if self.bbox_fourier_bands < 0:
+            self._fail("bbox_fourier_bands", f"must be >= 0, got {self.bbox_fourier_bands}")
         self._divides("crop_size", "patch_size")
         self._divides("vit_width", "vit_heads")
 
@@ -663,7 +672,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     }),
     "cpu-small": _merge(_dims(128), {
         "object_encoder": {"crop_size": 32, "patch_size": 8, "vit_width": 128, "vit_layers": 2, "vit_heads": 4,
-                           "bbox_dim": 64},
+                           "bbox_dim": 64, "bbox_fourier_bands": 6},
         "prompt_encoder": {"d_model": 128, "num_layers": 2, "num_heads": 4, "d_ff": 256, "d_kv": 32,
                            "adapter_hidden": 128, "max_vocab_size": 1000},
         "observation": {"hidden": 128},

@@ -19,6 +19,7 @@ bounding box; `segmentation_ids`, when given, say which ids are objects (others 
 
 from __future__ import annotations
 
+import math
 import os
 from typing import Any, Mapping, Sequence
 
@@ -76,7 +77,8 @@ class ObjectEncoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.vit = CropViT(cfg.crop_size, cfg.patch_size, cfg.vit_width, cfg.vit_layers, cfg.vit_heads)
-        self.bbox_mlp = nn.ModuleList(mlp([4, cfg.bbox_dim, cfg.bbox_dim]) for _ in range(cfg.num_views))
+        box_inputs = 4 * (1 + 2 * cfg.bbox_fourier_bands)
+        self.bbox_mlp = nn.ModuleList(mlp([box_inputs, cfg.bbox_dim, cfg.bbox_dim]) for _ in range(cfg.num_views))
         self.proj = nn.Linear(cfg.vit_width + cfg.bbox_dim, cfg.embed_dim)
 
     @property
@@ -92,14 +94,23 @@ class ObjectEncoder(nn.Module):
                              f"segmentation {tuple(seg.shape)}")
         return find_objects(rgb, seg, self.cfg.crop_size, object_ids, dummy_box)
 
+    def box_features(self, boxes: torch.Tensor) -> torch.Tensor:
+        """The box MLP's input: the box (N, 4), then sin / cos of 2^k pi times it per band."""
+        if self.cfg.bbox_fourier_bands == 0:
+            return boxes
+        freqs = math.pi * 2.0 ** torch.arange(self.cfg.bbox_fourier_bands, device=boxes.device, dtype=boxes.dtype)
+        angles = (boxes[:, :, None] * freqs).flatten(1)  # (N, 4 * bands)
+        return torch.cat([boxes, angles.sin(), angles.cos()], dim=1)
+
     def forward(self, objs: Objects) -> torch.Tensor:
         if len(objs) == 0:
             return torch.zeros(0, self.cfg.embed_dim, device=self.device)
         image = self.vit(objs.crops)
         box = torch.zeros(len(objs), self.cfg.bbox_dim, device=self.device, dtype=image.dtype)
+        features = self.box_features(objs.boxes)
         for v, box_mlp in enumerate(self.bbox_mlp):
             sel = objs.views == v
-            box[sel] = box_mlp(objs.boxes[sel]).to(box.dtype)  # under autocast the MLP's dtype may differ
+            box[sel] = box_mlp(features[sel]).to(box.dtype)  # under autocast the MLP's dtype may differ
         return self.proj(torch.cat([image, box], dim=1))
 
 

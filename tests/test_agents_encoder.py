@@ -70,6 +70,7 @@ def model():
     (ObjectEncoderConfig, "crop_size", 0),
     (ObjectEncoderConfig, "crop_size", 20),  # not a multiple of patch_size 16
     (ObjectEncoderConfig, "num_views", True),  # a bool is no int
+    (ObjectEncoderConfig, "bbox_fourier_bands", -1),
     (PromptEncoderConfig, "dropout", 1.5),
     (PromptEncoderConfig, "text_encoder_path", 3),
     (AlignmentConfig, "fusion_heads", 7),  # 768 not divisible by 7
@@ -201,6 +202,23 @@ def test_alignment_depends_on_current_observation_and_prompt(model):
         assert torch.allclose(single[0], z[1], atol=1e-5)  # a sample's z_align ignores its batch's padding
 
 
+def test_box_fourier_features():
+    cfg = preset_config("cpu-tiny", "object_encoder")
+    boxes = torch.tensor([[0.25, 0.5, 0.1, 0.2], [0.75, 0.5, 0.1, 0.2]])
+    assert torch.equal(ObjectEncoder(cfg).box_features(boxes), boxes)  # bands 0: the raw box
+    enc = ObjectEncoder(cfg.replace(bbox_fourier_bands=3))
+    f = enc.box_features(boxes)
+    assert f.shape == (2, 4 + 2 * 4 * 3) and torch.equal(f[:, :4], boxes)
+    angles = torch.pi * boxes[:, :, None] * torch.tensor([1.0, 2.0, 4.0])  # (N, 4 coords, 3 bands)
+    assert torch.allclose(f[:, 4:16], angles.flatten(1).sin(), atol=1e-6)
+    assert torch.allclose(f[:, 16:], angles.flatten(1).cos(), atol=1e-6)
+    x, s = scene([2], seed=1)
+    with torch.no_grad():
+        tokens = enc(enc.find(x[0], s[0]))
+    assert tokens.shape == (2 * V, 32) and torch.isfinite(tokens).all()
+    assert preset_config("cpu-small", "object_encoder").bbox_fourier_bands == 6
+
+
 def test_mask_decoder_loss_falls():
     torch.manual_seed(0)
     model = AlignmentModel(preset_configs("cpu-tiny")).train()
@@ -223,28 +241,79 @@ def test_mask_decoder_loss_falls():
     assert losses[-1] < 0.6 * losses[0], losses
 
 
-def test_progress_head_and_pretraining_step(model):
-    head = ProgressHead(preset_config("cpu-tiny", "progress_head"))
-    done, progress = head(torch.randn(4, 32))
-    assert done.shape == progress.shape == (4,) and ((progress >= 0) & (progress <= 1)).all()
-    assert isinstance(model.mask_decoder, MaskDecoder)
+def pretraining_batch(with_objects: bool = True) -> dict:
+    """A two-sample `KeyframeDataset`-like batch: x_0 = x_(i-1), then two other scenes; the
+    second sample is the last step of its chain."""
     x0, s0 = scene([2, 3], seed=1)
     x1, s1 = scene([2, 3], seed=2)
     x2, s2 = scene([2, 3], seed=3)
     batch = {"x0": x0, "seg0": s0, "x_prev": x0, "seg_prev": s0, "x_cur": x1, "seg_cur": s1, "x_next": x2,
              "seg_next": s2, "residual_mask": s0 != s1, "is_last": torch.tensor([False, True]),
              "step": torch.tensor([1, 2]), "horizon": torch.tensor([3, 2]), "end_effector": torch.tensor([0, 1]),
-             "prompt": [prompt(), prompt(n=3)], "objects": [{10: {}, 11: {}}, {10: {}, 11: {}, 12: {}}]}
+             "prompt": [prompt(), prompt(n=3)]}
+    if with_objects:
+        batch["objects"] = [{10: {}, 11: {}}, {10: {}, 11: {}, 12: {}}]
+    return batch
+
+
+def test_progress_head_and_pretraining_step(model):
+    head = ProgressHead(preset_config("cpu-tiny", "progress_head"))
+    done, progress = head(torch.randn(4, 32))
+    assert done.shape == progress.shape == (4,) and ((progress >= 0) & (progress <= 1)).all()
+    assert isinstance(model.mask_decoder, MaskDecoder)
+    batch = pretraining_batch()
     model.zero_grad()
     loss, info = model(batch)
     assert torch.isfinite(loss) and info["batch"] == 4
-    assert {"mask_loss", "progress_loss", "done_acc"} <= set(info)
+    assert {"mask_loss", "mask_loss_blind", "progress_loss", "done_acc", "z_spread"} <= set(info)
+    assert info["z_spread"] > 0.01  # an untrained S gives each sample its own z_align
     loss.backward()  # the gradient reaches every part: ViT, box MLPs, adapter, T5, S, both heads
     for name, module in [("vit", model.encoder.object_encoder.vit), ("bbox", model.encoder.object_encoder.bbox_mlp),
                          ("adapter", model.encoder.prompt.adapter), ("t5", model.encoder.prompt.t5),
                          ("obs", model.encoder.observation.proj), ("alignment", model.alignment),
                          ("mask_decoder", model.mask_decoder), ("progress_head", model.progress_head)]:
         assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.parameters()), name
+
+
+def test_pretraining_mask_loss_is_the_decoders_loss_over_both_streams(model):
+    """forward encodes the prompt and x_0 once for both streams: the same loss as S(x_0, x_(i-1))
+    and S(x_0, x_i) computed each on its own."""
+    from agents.alignment import _residual
+    batch = pretraining_batch()
+    x0, s0, x1, s1, x2, s2 = (batch[k] for k in ("x0", "seg0", "x_cur", "seg_cur", "x_next", "seg_next"))
+    ids = [[10, 11], [10, 11, 12]]
+    with torch.no_grad():
+        _, info = model(batch)
+        ee = batch["end_effector"]
+        z_prev, _, _ = model.align(x0, s0, x0, s0, ee, batch["prompt"], ids)
+        z_cur, _, _ = model.align(x0, s0, x1, s1, ee, batch["prompt"], ids)
+        next_mask = _residual(x1, x2, s1, s2, 8) & ~batch["is_last"].view(-1, 1, 1, 1)
+        expected = model.mask_decoder.loss(model.mask_decoder(torch.cat([z_prev, z_cur])),
+                                           torch.cat([batch["residual_mask"], next_mask]))
+    assert info["mask_loss"] == pytest.approx(expected.item(), rel=1e-5)
+
+
+def test_blind_mask_loss_is_the_best_sample_blind_map():
+    dec = MaskDecoder(preset_config("cpu-tiny", "mask_decoder", pos_weight=5.0))
+    g = torch.Generator().manual_seed(0)
+    target = torch.rand(6, V, H, H, generator=g) < 0.2
+    blind = dec.blind_loss(target)
+    share = target.float().mean(0, keepdim=True)
+    best = torch.logit((5 * share / (5 * share + 1 - share)).clamp(1e-6, 1 - 1e-6)).expand_as(target)
+    assert torch.allclose(blind, dec.loss(best, target))
+    for shift in (-0.3, 0.3):  # any other sample-blind map does worse
+        assert dec.loss(best + shift, target) > blind
+    assert dec.loss(torch.where(target, 8.0, -8.0), target) < 0.01 * blind  # a map that knows each sample: far below
+
+
+def test_z_spread_is_zero_when_z_align_ignores_the_sample(model):
+    batch = pretraining_batch(with_objects=False)
+    collapsed = AlignmentModel(preset_configs("cpu-tiny")).eval()
+    collapsed.load_state_dict(model.state_dict())
+    with torch.no_grad():
+        assert collapsed(batch)[1]["z_spread"] > 0.01
+        collapsed.alignment.align.norm.weight.zero_()  # z_align = the LayerNorm's bias, whatever the input
+        assert collapsed(batch)[1]["z_spread"] < 1e-6
 
 
 def test_checkpoint_round_trip(tmp_path):
