@@ -429,7 +429,12 @@ class PlannerConfig(ConfigBase):
     background is the easy zero target and not a copy the UNet must learn pixel for pixel
     (the CPU presets; see `agents.planner`). `change_weight` w weights the loss at the pixels
     that change between x_{i-1} and x_i by 1 + w (0: the paper's plain mean); at 64 px the moved
-    object is 0.7 % of the pixels, so with w = 0 the loss barely sees it. `zero_init_output`
+    object is 0.7 % of the pixels, so with w = 0 the loss barely sees it. But w biases the x_0
+    prediction: where a pixel changes with probability p, the weighted loss is least at a
+    (1 + w) p / (1 + w p) share of the change, not p (w = 100, p = 1 %: half the object's
+    colour), and sampled subgoals come out as smears of the object over every place it might go.
+    Hence train with a large w, then lower it on `--resume` (the field may differ there, it
+    weighs the loss and is not part of the model): see the README's sweep run. `zero_init_output`
     starts the UNet's last convolution at zero, so that an untrained residual planner is exactly
     "copy x_{i-1}" and training spends itself on the pixels that change."""
 

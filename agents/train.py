@@ -77,9 +77,10 @@ CHECKPOINT_DIR = "checkpoint"
 POLICY_DIR = "policy"
 STATE_NAME = "training_state.pt"
 #: Config fields that may differ between a checkpoint and the run that resumes it: where the
-#: tokenizer was read from and how the closed loop samples (the guidance scale included); the
-#: optimisers are checked per stage (`check_resume_config`).
-RESUME_FREE = ("prompt_encoder.tokenizer_path", "inference.", "planner.guidance_scale")
+#: tokenizer was read from, how the closed loop samples (the guidance scale included) and the
+#: planner's per-pixel loss weight (a fine-tune may lower it: it weighs the loss, it is not part
+#: of the model); the optimisers are checked per stage (`check_resume_config`).
+RESUME_FREE = ("prompt_encoder.tokenizer_path", "inference.", "planner.guidance_scale", "planner.change_weight")
 
 
 class TrainError(RuntimeError):

@@ -278,7 +278,11 @@ def test_bad_inputs_give_clear_errors(demos, tmp_path, monkeypatch):
         run_train(demos, planner_run, "--stage", "planner", "--steps", 2)
     with pytest.raises(train.TrainError, match=r"(?s)2 field\(s\) differ.*planner\.layers_per_block.*planner\.p_uncond"):
         run_train(demos, planner_run, "--stage", "planner", "--steps", 3, "--resume", "--set",
-                  "planner.guidance_scale=3.0", "planner.p_uncond=0.2", "planner.layers_per_block=2")
+                  "planner.guidance_scale=3.0", "planner.change_weight=5", "planner.p_uncond=0.2",
+                  "planner.layers_per_block=2")
+    # the loss weight is not part of the model: a fine-tune may change it
+    tuned = run_train(demos, planner_run, "--stage", "planner", "--steps", 3, "--resume", "--set", "planner.change_weight=5")
+    assert tuned["planner"]["steps"] == 3 and not tuned["planner"].get("skipped")
     with pytest.raises(train.TrainError, match=r"cannot train align further \(0 steps\) after planner"):
         run_train(demos, planner_run, "--stage", "align", "--steps", 2, "--resume")
     with pytest.raises(train.TrainError, match=r"invalid config: .*embed_dim differs.*planner\.embed_dim=64"):
