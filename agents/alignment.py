@@ -30,6 +30,7 @@ from agents.config import (PART_CONFIGS, AlignmentConfig, ConfigBase, MaskDecode
                            check_embed_dims)
 from agents.encoder import MultimodalEncoder
 from agents.layers import CrossAttentionBlock, SelfAttentionBlock, concat_packed, last_token, pack, mlp
+from cotd_maniskill.residual import RESIDUAL_THRESHOLD, residual_mask
 
 
 class FusionModule(nn.Module):
@@ -168,17 +169,6 @@ class ProgressHead(nn.Module):
                 + F.mse_loss(progress, progress_target.float()))
 
 
-#: as `cotd_maniskill.dataset.RESIDUAL_THRESHOLD`: an rgb change above it counts as a residual.
-RESIDUAL_THRESHOLD = 8
-
-
-def _residual(rgb_a, rgb_b, seg_a, seg_b, threshold: int) -> torch.Tensor:
-    """Where frame b differs from frame a, as `cotd_maniskill.dataset.residual_mask` (not
-    imported: `cotd_maniskill` loads the simulator on import)."""
-    diff = (rgb_a.to(torch.int16) - rgb_b.to(torch.int16)).abs().amax(dim=-3)
-    return (diff > threshold) | (seg_a != seg_b)
-
-
 class AlignmentModel(nn.Module):
     """The first stage of Algorithm 1: the multimodal encoder, S, the mask decoder and the
     done / progress head. `cfgs` = {part: config} (e.g. `preset_configs("cpu-tiny")`; parts
@@ -232,7 +222,7 @@ class AlignmentModel(nn.Module):
             None if object_ids is None else object_ids * 2)
         z = self.alignment(obs0.repeat(2, 1, 1), obs0_mask.repeat(2, 1), obs, obs_mask, prompt.repeat(2, 1, 1),
                            prompt_mask.repeat(2, 1))
-        next_mask = _residual(t["x_cur"], t["x_next"], t["seg_cur"], t["seg_next"], residual_threshold)
+        next_mask = residual_mask(t["x_cur"], t["x_next"], t["seg_cur"], t["seg_next"], residual_threshold)
         next_mask &= ~t["is_last"].view(-1, 1, 1, 1)
         mask_target = both(t["residual_mask"], next_mask)
         done_target = both(torch.zeros_like(t["is_last"]), t["is_last"])

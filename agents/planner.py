@@ -46,6 +46,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from agents.config import PRESETS, ConfigBase, OptimConfig, PlannerConfig
+from cotd_maniskill.residual import RESIDUAL_THRESHOLD, rgb_changed
 
 # ----------------------------------------------------------------------------------- configs
 # The configs live in `agents.config`; these names are kept here for the modules that import them.
@@ -70,9 +71,9 @@ def make_lr_scheduler(optimizer: torch.optim.Optimizer, cfg: OptimConfig) -> tor
                          num_training_steps=cfg.total_steps)
 
 
-# |x_i - x_{i-1}| (model range [-1, 1]) above which a pixel counts as changed: ~13 of 255 levels,
-# above the renderer's noise between two keyframes of the same scene.
-CHANGE_THRESHOLD = 0.1
+# Levels of 0..255 per unit of the model range [-1, 1] (`images_to_model`): the changed-pixel rule
+# (`cotd_maniskill.residual`) counts in levels.
+MODEL_LEVELS_PER_UNIT = 127.5
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
@@ -199,14 +200,15 @@ class VisualPlanner(nn.Module):
 
     def change_weights(self, x_target: torch.Tensor, x_cond: torch.Tensor) -> torch.Tensor | None:
         """Per-pixel loss weights (B, 3V, H, W): 1 + `change_weight` where the target differs from
-        the condition (any colour of that view by more than `CHANGE_THRESHOLD`, model range), 1
-        elsewhere; None when `change_weight` is 0 (the paper's plain mean)."""
+        the condition (any colour of that view by more than `RESIDUAL_THRESHOLD` levels, the
+        dataset's residual rule), 1 elsewhere; None when `change_weight` is 0 (the paper's plain mean)."""
         if self.cfg.change_weight == 0:
             return None
         b, c, h, w = x_target.shape
-        diff = (x_target - x_cond).abs().view(b, self.cfg.num_views, 3, h, w).amax(dim=2, keepdim=True)
-        changed = (diff > CHANGE_THRESHOLD).to(x_target.dtype)
-        return (1 + self.cfg.change_weight * changed).expand(b, self.cfg.num_views, 3, h, w).reshape(b, c, h, w)
+        views = (b, self.cfg.num_views, 3, h, w)
+        changed = rgb_changed(x_target.view(views), x_cond.view(views), RESIDUAL_THRESHOLD, MODEL_LEVELS_PER_UNIT)
+        weights = 1 + self.cfg.change_weight * changed.to(x_target.dtype)[:, :, None]
+        return weights.expand(views).reshape(b, c, h, w)
 
     def predict(self, x_t: torch.Tensor, t: torch.Tensor, x_cond: torch.Tensor, hidden: torch.Tensor,
                 mask: torch.Tensor, direction: torch.Tensor) -> torch.Tensor:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import statistics
@@ -21,9 +22,13 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+import torch
+from torch.utils.data import DataLoader
 
-import cotd_maniskill  # noqa: F401  (registers the envs)
+from cotd_maniskill import gen_demos
 from cotd_maniskill.assets.shapes import ALL_SHAPES
+from cotd_maniskill.dataset import KeyframeDataset, collate
+from cotd_maniskill.demo_format import demo_files, load_json
 from cotd_maniskill.primitives import (
     MotionPlanner,
     PrimitiveActionWrapper,
@@ -33,8 +38,9 @@ from cotd_maniskill.primitives import (
     push_stroke,
     top_down_pose,
 )
-from cotd_maniskill.tabletop_env import ObjectSpec
+from cotd_maniskill.tabletop_env import ObjectSpec  # importing it registers CotdTabletop-v1
 from cotd_maniskill.workspace import TRANSIT_HEIGHT, WORKSPACE
+from tasks import check_task_id
 
 
 def make_primitive_env(robot: str, objects, camera_size: int = 128):
@@ -150,13 +156,6 @@ def measure_dataset(root: str, workers: int = 0, batch_size: int = 16, max_open_
     order, then shuffled, as many times as it takes to read `min_samples` (so that a small and a
     large dataset do the same work); memory of this process (kB) and throughput. Run it in a
     fresh process."""
-    import math
-
-    import torch
-    from torch.utils.data import DataLoader
-
-    from cotd_maniskill.dataset import KeyframeDataset, collate
-
     rss_start = _rss_kb()
     t = time.perf_counter()
     ds = KeyframeDataset(root, max_open_files=max_open_files)
@@ -196,17 +195,13 @@ def bench_dataset(source: Path | None, copies: list[int], workers: int, batch_si
                   max_open_files: int = 16) -> list[dict]:
     """The dataset over `c` links of every chunk of `source` for each c in `copies`, each measured
     in its own process (so that one's memory does not show in the other's)."""
-    from cotd_maniskill.demo_format import demo_files, load_json
-
     tmp = Path(tempfile.mkdtemp(prefix="cotd-bench-dataset-"))
     try:
         if source is None:
-            from cotd_maniskill.gen_demos import main as gen_demos
-
             source = tmp / "source"
             print(f"no --source: generating 3 RearrangeThenRestore-v1 episodes (64 px) in {source}", flush=True)
-            gen_demos(["--task", "rearrange", "--num-episodes", "3", "--out", str(source), "--obs-res", "64",
-                       "--chunk-size", "1"])
+            gen_demos.main(["--task", "rearrange", "--num-episodes", "3", "--out", str(source), "--obs-res", "64",
+                            "--chunk-size", "1"])
         files = demo_files(source)
         if not files:
             raise SystemExit(f"error: {source}: no demonstration files (an .h5 with its .json)")
@@ -260,9 +255,6 @@ VIMA_ONE_PROCESS = {"RearrangeThenRestore-v1": (16, 18), "PickInOrderThenRestore
 
 def bench_gen_demos(tasks: list[str], episodes: int, workers: int, obs_res: int) -> list[dict]:
     """gen_demos with and without images, back to back in one run, per task."""
-    from cotd_maniskill import gen_demos
-    from tasks import check_task_id
-
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for task in map(check_task_id, tasks):
@@ -331,8 +323,6 @@ def main(argv=None):
             val = f"{v:10.3f}" if isinstance(v, float) else f"{v:>10s}"
             print(f"{k:36s} {val}  {targets.get(k, '')}".rstrip())
     elif args.what == "dataset":
-        from cotd_maniskill.demo_format import demo_files
-
         source = args.source
         if source is None and Path("data/demos").is_dir() and demo_files("data/demos"):
             source = Path("data/demos")

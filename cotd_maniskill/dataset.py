@@ -54,27 +54,14 @@ from torch.utils.data import Dataset
 
 from cotd_maniskill.demo_format import (PRIMITIVE_KEYS, DemoFileError, check_episode, demo_files,
                                         open_demo_file, read_array)
+from cotd_maniskill.residual import RESIDUAL_THRESHOLD, residual_mask
 
 END_EFFECTORS = {"gripper": 0, "spatula": 1}
-#: An rgb change (max over channels, 0..255) larger than this counts as a residual. Rendering
-#: the same scene twice differs by at most 1-2 levels; a moved object by far more.
-RESIDUAL_THRESHOLD = 8
 IMAGE_KEYS = ("x0", "x_prev", "x_cur", "x_next")
 SEG_KEYS = ("seg0", "seg_prev", "seg_cur", "seg_next")
 
 
 # ---------------------------------------------------------------------------------- helpers
-def residual_mask(rgb_a, rgb_b, seg_a, seg_b, threshold: int = RESIDUAL_THRESHOLD):
-    """Where frame b differs from frame a: the segmentation changed, or some rgb channel moved
-    by more than `threshold`. rgb (..., 3, H, W), segmentation (..., H, W); numpy or torch
-    (the result is of the same kind), bool (..., H, W)."""
-    if isinstance(rgb_a, torch.Tensor):
-        diff = (rgb_a.to(torch.int16) - rgb_b.to(torch.int16)).abs().amax(dim=-3)
-        return (diff > threshold) | (seg_a != seg_b)
-    diff = np.abs(np.asarray(rgb_a, dtype=np.int16) - np.asarray(rgb_b, dtype=np.int16)).max(axis=-3)
-    return (diff > threshold) | (np.asarray(seg_a) != np.asarray(seg_b))
-
-
 def prompt_segments(template: str, words: dict[str, str]) -> list[tuple[str, str]]:
     """The prompt in reading order: ("text", str) pieces (words filled in, adjacent text joined)
     and ("image", placeholder) pieces."""

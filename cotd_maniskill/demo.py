@@ -14,11 +14,10 @@ import gymnasium as gym
 import imageio.v3 as iio
 import numpy as np
 
-import cotd_maniskill  # noqa: F401
 from cotd_maniskill.assets.shapes import ALL_SHAPES
 from cotd_maniskill.primitives import PrimitiveActionWrapper, object_xy, primitive_action, push_stroke
 from cotd_maniskill.prompt import MultimodalPrompt, render_object_asset
-from cotd_maniskill.tabletop_env import ObjectSpec
+from cotd_maniskill.tabletop_env import ObjectSpec  # importing it registers CotdTabletop-v1
 
 DEMO_OBJECTS = [
     ObjectSpec("block", "red"), ObjectSpec("star", "stripes"), ObjectSpec("ring", "polka_dots"),

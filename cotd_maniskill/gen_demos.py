@@ -38,9 +38,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from cotd_maniskill.assets.partitions import check_level
 from cotd_maniskill.demo_format import (CHECKSUM, FORMAT_NAME, FORMAT_VERSION, PRIMITIVE_KEYS, load_json,
                                         write_state_tree, write_views)
+from cotd_maniskill.primitives import PrimitiveActionWrapper
 from cotd_maniskill.tabletop_env import VIEWS
+from tasks import TASKS, check_task_id  # importing tasks registers the task packs
+from tasks.oracle import run_oracle
 
 DEFAULT_OUT = Path("data/demos")
 DEFAULT_EPISODES = 4  # per task, for the no-argument run
@@ -149,9 +153,6 @@ class Setting:
 
 def make_recording_env(task_id: str, level: str, size: int | None, obs_res: int):
     """A task env in pd_joint_pos, state-only (obs_mode none), recorder under the primitives."""
-    import tasks  # noqa: F401  (registers the task packs)
-    from cotd_maniskill.primitives import PrimitiveActionWrapper
-
     kwargs = dict(level=level, size=size, camera_size=obs_res, obs_mode="none", control_mode="pd_joint_pos",
                   sim_backend="physx_cpu")
     env = PrimitiveActionWrapper(StepRecorder(gym.make(task_id, **kwargs)))
@@ -256,8 +257,6 @@ def _env_for(chunk: Chunk):
 
 def run_chunk(chunk: Chunk) -> dict:
     """Generate a chunk's seeds and write its files (temporary names, renamed when complete)."""
-    from tasks.oracle import run_oracle
-
     t0 = time.perf_counter()
     env, env_kwargs = _env_for(chunk)
     progress = _WORKER.get("progress")
@@ -391,8 +390,6 @@ def parse_args(argv=None):
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
-    from cotd_maniskill.assets.partitions import check_level
-    from tasks import TASKS, check_task_id
 
     try:
         level = check_level(args.level)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import importlib
 
-import cotd_maniskill  # noqa: F401  (registers the base world)
+import cotd_maniskill.tabletop_env  # noqa: F401  (registers the base world)
 from tasks.base import LongHorizonTask
 
 # One module per task; add a new task's module here and the test sweep picks it up.

@@ -12,7 +12,7 @@ import gymnasium as gym
 import pytest
 import torch
 
-import cotd_maniskill  # noqa: F401  (registers CotdTabletop-v1)
+import cotd_maniskill.tabletop_env  # noqa: F401  (registers CotdTabletop-v1)
 from cotd_maniskill.primitives import PrimitiveActionWrapper
 
 

@@ -278,7 +278,7 @@ def test_progress_head_and_pretraining_step(model):
 def test_pretraining_mask_loss_is_the_decoders_loss_over_both_streams(model):
     """forward encodes the prompt and x_0 once for both streams: the same loss as S(x_0, x_(i-1))
     and S(x_0, x_i) computed each on its own."""
-    from agents.alignment import _residual
+    from cotd_maniskill.residual import residual_mask
     batch = pretraining_batch()
     x0, s0, x1, s1, x2, s2 = (batch[k] for k in ("x0", "seg0", "x_cur", "seg_cur", "x_next", "seg_next"))
     ids = [[10, 11], [10, 11, 12]]
@@ -287,7 +287,7 @@ def test_pretraining_mask_loss_is_the_decoders_loss_over_both_streams(model):
         ee = batch["end_effector"]
         z_prev, _, _ = model.align(x0, s0, x0, s0, ee, batch["prompt"], ids)
         z_cur, _, _ = model.align(x0, s0, x1, s1, ee, batch["prompt"], ids)
-        next_mask = _residual(x1, x2, s1, s2, 8) & ~batch["is_last"].view(-1, 1, 1, 1)
+        next_mask = residual_mask(x1, x2, s1, s2, 8) & ~batch["is_last"].view(-1, 1, 1, 1)
         expected = model.mask_decoder.loss(model.mask_decoder(torch.cat([z_prev, z_cur])),
                                            torch.cat([batch["residual_mask"], next_mask]))
     assert info["mask_loss"] == pytest.approx(expected.item(), rel=1e-5)
