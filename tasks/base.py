@@ -32,6 +32,11 @@ from cotd_maniskill.tabletop_env import ObjectSpec, TabletopEnv
 # evaluation level never replays a training placement even for the same seed.
 LEVEL_SALT = {level: i + 1 for i, level in enumerate(LEVELS)}
 
+#: VIMA-Bench's tolerances for "an object is at a pose": position (metres) and yaw (modulo the
+#: shape's symmetry). Each task's docstring says how it measures them.
+POSITION_TOLERANCE = 0.03
+YAW_TOLERANCE = np.deg2rad(15.0)
+
 
 @dataclass
 class AssetSpec:

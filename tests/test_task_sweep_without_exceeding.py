@@ -17,15 +17,13 @@ import tasks
 from cotd_maniskill.assets.partitions import load_partition
 from tasks.oracle import make_task_env, run_oracle
 from tasks.sweep_without_exceeding import (
-    BLOCK_HALF,
     LINE_UP_TOLERANCE,
     PROMPT_TEMPLATE,
     PROMPT_TEMPLATE_L3,
     QUANTIFIERS,
-    X_OPEN,
-    Y_INNER,
     SweepWithoutExceeding,
 )
+from tasks.sweep_without_exceeding.scene import BLOCK_HALF, X_OPEN, Y_INNER
 
 TASK = SweepWithoutExceeding.TASK_ID
 
@@ -320,11 +318,11 @@ def test_state_dict_round_trip_mid_episode(env):
     env.step(b.oracle_action())
     assert int(b.task_state["num_swept"][0]) == 1
     state = b.get_state_dict()
-    poses = {n: b.xy(n).copy() for n in b._blocks}
+    poses = {n: b.xy(n).copy() for n in b.block_names}
     next_action = b.oracle_action()
     # wreck the scene: a distractor in the region latches a failure, a target leaves the zone
     d0 = b.objects_with_role("distractor")[0]
-    swept = [n for n in b.objects_with_role("target") if b._zone_flags(b.block_states())["in_zone"][b._blocks.index(n)]]
+    swept = [n for n in b.objects_with_role("target") if b.zone_flags(b.block_states())["in_zone"][b.block_names.index(n)]]
     put(b, d0, zone_xy(b, 0.0, 0.01))
     park(b, swept[0])
     f = flags(b)
