@@ -15,7 +15,8 @@ from cotd_maniskill.assets.partitions import load_partition
 from cotd_maniskill.assets.shapes import SHAPES
 from tasks.base import yaw_error
 from tasks.oracle import make_task_env, run_oracle
-from tasks import rearrange_then_restore as R
+from tasks.rearrange_then_restore import env as R
+from tasks.rearrange_then_restore.oracle import stable_grasps
 
 TASK = "RearrangeThenRestore-v1"
 
@@ -155,21 +156,21 @@ def test_rotate_angles_are_not_symmetries():
 
 def test_stable_grasps_close_across_flat_sides():
     for shape in SHAPES:
-        assert R.stable_grasps(shape), shape
+        assert stable_grasps(shape), shape
     # the hexagon (vertices on +-x) and the diamond are squeezed across parallel edges, never
     # across two vertices, which would turn them in the fingers
-    for x, y, a, _ in R.stable_grasps("hexagon")[:3]:
+    for x, y, a, _ in stable_grasps("hexagon")[:3]:
         assert abs(np.rad2deg(a) % 60 - 30) < 1e-3
     edge_normal = np.rad2deg(np.arctan2(0.018, 0.025))
-    for x, y, a, _ in R.stable_grasps("diamond")[:2]:
+    for x, y, a, _ in stable_grasps("diamond")[:2]:
         assert min(abs(np.rad2deg(a) - edge_normal), abs(np.rad2deg(a) - (180 - edge_normal))) < 1e-3
-    assert all(abs(np.rad2deg(a) - 90) < 1e-3 for _, _, a, _ in R.stable_grasps("pill"))  # across, never along
+    assert all(abs(np.rad2deg(a) - 90) < 1e-3 for _, _, a, _ in stable_grasps("pill"))  # across, never along
     # the U is squeezed on solid material under the pads' middle, never by the end of one arm
     # next to its slot (a finger then slips into the slot and the U hangs on it)
-    assert all(q == 0 for *_, q in R.stable_grasps("letter_U")[:8])
+    assert all(q == 0 for *_, q in stable_grasps("letter_U")[:8])
     assert all(not (q == 0 and 1e-6 < abs(x) < 0.01 and abs(np.rad2deg(a) - 90) < 1)
-               for x, y, a, q in R.stable_grasps("letter_U"))
-    assert all(y > -0.015 for x, y, a, q in R.stable_grasps("letter_U"))  # no finger in the slot
+               for x, y, a, q in stable_grasps("letter_U"))
+    assert all(y > -0.015 for x, y, a, q in stable_grasps("letter_U"))  # no finger in the slot
 
 
 # --------------------------------------------------------------------------------------------- #

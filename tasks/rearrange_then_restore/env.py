@@ -5,29 +5,29 @@ the targets to match it (moving a distractor that sits on a goal out of the way 
 every target back where it started. Level L3 adds a final demand to the prompt (rotate one target,
 or stack one object on another).
 
-Module constants are the task's tolerances and VIMA-Bench's parameters (see the class docstring).
+Module constants are the task's tolerances and VIMA-Bench's parameters (see the class docstring);
+the oracle is in `tasks.rearrange_then_restore.oracle`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 import torch
 from mani_skill.utils.registration import register_env
 
 from cotd_maniskill.assets.partitions import check_level
-from cotd_maniskill.assets.shapes import ALL_SHAPES, GRIPPER_MAX_OPENING, SHAPES
+from cotd_maniskill.assets.shapes import ALL_SHAPES, SHAPES
 from cotd_maniskill.tabletop_env import ObjectSpec
 from cotd_maniskill.workspace import WORKSPACE
-from tasks.base import AssetSpec, Episode, LongHorizonTask, as_bool, primitive_action, wrap_angle, yaw_error
+from tasks.base import POSITION_TOLERANCE, YAW_TOLERANCE, AssetSpec, Episode, LongHorizonTask, as_bool
+from tasks.geometry import unit_vector, yaw_error
+from tasks.rearrange_then_restore.oracle import RearrangeOracle
 
 # ---------------------------------------------------------------------------------- tolerances
-#: "object at a pose": its origin within this xy distance (m) of the pose.
-POSITION_TOLERANCE = 0.03
-#: yaw tolerance (rad), modulo the shape's yaw symmetry (L3 rotate demand only).
-YAW_TOLERANCE = np.deg2rad(15.0)
+# "object at a pose": its origin within POSITION_TOLERANCE (xy distance, m) of the pose; its yaw
+# within YAW_TOLERANCE (rad), modulo the shape's yaw symmetry (L3 rotate demand only).
 #: "at rest on the table": origin z within this of the shape's rest z ...
 REST_Z_TOLERANCE = 0.01
 #: ... and speed below this (m/s).
@@ -66,20 +66,6 @@ STACK_BASE_SHAPES = ("block", "hexagon", "pentagon", "round")
 PROMPT_TEMPLATE = "Rearrange objects to this setup {scene} and then restore."
 ROTATE_TEMPLATE = PROMPT_TEMPLATE + " Finally rotate {object} {angle} degrees."
 STACK_TEMPLATE = PROMPT_TEMPLATE + " Finally stack {object} on {base_object}."
-
-# ---------------------------------------------------------------------------------- oracle
-#: open Panda fingers, in the gripper frame: along the closing axis from this to that distance
-#: of the grasp point, this half width across it (measured from the finger collision boxes).
-FINGER_INNER, FINGER_OUTER, FINGER_HALF_WIDTH = 0.035, 0.07, 0.012
-#: finger clearances above this are all "clear": candidates are then ranked by preference.
-CLEARANCE_CAP = 0.008
-#: yaw offsets (rad) a retry may set an object down with where its yaw is not checked.
-RETRY_YAW_OFFSETS = tuple(np.deg2rad([0.0, 30.0, -30.0, 60.0, -60.0]))
-#: a retry changes a closing yaw by more than this (rad, modulo pi).
-RETRY_MIN_YAW_CHANGE = np.deg2rad(25.0)
-#: candidates whose motion plans the oracle checks before it settles for the first one, and
-#: pending moves it tries (2 candidates each) when none of the first move's can be planned.
-DRY_RUN_CANDIDATES, DRY_RUN_MOVES = 8, 4
 
 # phases (self.task_state["phase"])
 REARRANGING, MATCHED, RESTORED = 0, 1, 2
@@ -154,7 +140,7 @@ def _random_layout(rng, requests, workspace, clearance):
             low, high = workspace.low + req.radius, workspace.high - req.radius
             for _ in range(50):
                 a = rng.uniform(-np.pi, np.pi)
-                xy = out[req.anchor] + CONFLICT_OFFSET * np.sqrt(rng.uniform()) * np.array([np.cos(a), np.sin(a)])
+                xy = out[req.anchor] + CONFLICT_OFFSET * np.sqrt(rng.uniform()) * unit_vector(a)
                 if np.all(xy >= low) and np.all(xy <= high) and all(
                         np.linalg.norm(xy - p) >= req.radius + r + clearance for k, p, r in placed if k != req.anchor):
                     break
@@ -204,118 +190,6 @@ def rotate_angles(symmetry: int) -> list[int]:
     angle is at least twice the yaw tolerance away from every symmetry of the shape."""
     return [a for a in ROTATE_ANGLES_DEG
             if symmetry != 0 and yaw_error(np.deg2rad(a), 0.0, symmetry) >= 2 * YAW_TOLERANCE - 1e-9]
-
-
-# ---------------------------------------------------------------------------------- grasps
-#: half width of a Panda finger pad across the closing axis (the strip the fingers squeeze).
-PAD_HALF_WIDTH = 0.009
-#: the pads' middle line, as a strip this wide; and their inner part.
-PAD_LINE_HALF_WIDTH, PAD_INNER_HALF_WIDTH = 0.0005, 0.005
-_GRASP_ANGLES = np.deg2rad(np.arange(0.0, 180.0, 5.0))
-_GRASP_LATERALS = np.arange(-0.012, 0.0121, 0.003)
-_ROT_PERTURB = np.deg2rad([-8.0, -4.0, 4.0, 8.0])
-_SHIFT_PERTURB = (-0.004, -0.002, 0.002, 0.004)
-
-
-@lru_cache(maxsize=None)
-def stable_grasps(shape: str) -> tuple[tuple[float, float, float], ...]:
-    """Top-down parallel-jaw grasps (x, y, closing angle) in the object frame that a squeeze
-    does not turn or push out, best first.
-
-    The shapes' own `grasps` include some across two vertices or two slanted edges (the hexagon's
-    and diamond's first, the triangle's first): closing the fingers turns such an object by up to
-    60 degrees or squeezes it out of the fingers during the carry. A grasp here is a closing line
-    (angle, lateral offset of the line from the origin) whose squeezed width -- the extent along
-    the closing axis of the material inside the pads' strip -- does not shrink when the object
-    turns by a few degrees or slides a few mm across the line: the squeeze has nothing to turn or
-    push it towards; and the open fingers come down clear of it. The grasp point is the middle
-    of that material. Only grasps of the best contact quality the shape has are kept: 0 = both
-    extreme points it squeezes lie on the pads' middle line (most shapes), 1 = within 5 mm of it
-    (the V), 2 = anywhere (the star: its tips are narrower than a pad). Ranked by the grasp
-    point's distance from the origin (the object turns about the grasp point). Returns
-    (x, y, closing angle, quality)."""
-    from shapely import affinity
-    from shapely.geometry import Polygon, box
-    from shapely.ops import unary_union
-
-    spec = SHAPES[shape]
-    body = unary_union([Polygon(np.asarray(p)[:, :2]).convex_hull for p in spec.parts]).buffer(0)
-    big = 0.2
-
-    def extent(geom, angle, lateral, half=PAD_HALF_WIDTH):
-        # material of `geom` in the strip |v . x - lateral| <= half (v across the closing axis):
-        # its extent (lo, hi) along the closing axis
-        g = affinity.rotate(geom, -angle, origin=(0, 0), use_radians=True)  # closing axis -> +x
-        m = g.intersection(box(-big, lateral - half, big, lateral + half))
-        if m.is_empty or m.area < 1e-9:
-            return None
-        x0, _, x1, _ = m.bounds
-        return x0, x1
-
-    def width(geom, angle, lateral, half=PAD_HALF_WIDTH):
-        e = extent(geom, angle, lateral, half)
-        return None if e is None else (e[1] - e[0], (e[0] + e[1]) / 2)
-
-    # closing across the hull's edges exactly (flat pads on flat sides), and every 5 degrees
-    hull = np.asarray(body.convex_hull.exterior.coords)
-    edges = np.diff(hull, axis=0)
-    edges = edges[np.linalg.norm(edges, axis=1) > 0.004]
-    normals = np.mod(np.arctan2(edges[:, 0], -edges[:, 1]), np.pi)
-    angles = list(np.unique(np.round(normals, 6)))
-    angles += [a for a in _GRASP_ANGLES if np.min(np.abs((np.asarray(angles + [9.0]) - a + np.pi / 2) % np.pi
-                                                         - np.pi / 2)) > np.deg2rad(2)]
-    out = []
-    for a in angles:
-        for lat in _GRASP_LATERALS:
-            w = width(body, a, lat)
-            if w is None:
-                continue
-            w0, mid = w
-            # the open fingers (inner faces 4 cm from the grasp point) come down clear of it
-            g = affinity.rotate(body, -a, origin=(0, 0), use_radians=True)
-            fingers = (box(mid + 0.04, lat - 0.011, mid + 0.066, lat + 0.011),
-                       box(mid - 0.066, lat - 0.011, mid - 0.04, lat + 0.011))
-            if any(g.intersection(f).area > 1e-8 for f in fingers):
-                continue
-            # contact quality: 0 = both contacts on the pads' middle line; 1 = within 5 mm of it;
-            # 2 = at a pad's edge only (where a turn of the object lets a finger slip past it,
-            # e.g. into the slot of a U, and the object hangs on the finger)
-            strip, line = extent(body, a, lat), extent(body, a, lat, PAD_LINE_HALF_WIDTH)
-            inner = width(body, a, lat, PAD_INNER_HALF_WIDTH)
-            quality = (0 if line is not None and abs(line[0] - strip[0]) < 1e-3 and abs(line[1] - strip[1]) < 1e-3
-                       else 1 if inner is not None and inner[0] >= w0 - 2e-4 else 2)
-            u, v = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
-            centre = mid * u + lat * v  # the grasp point
-            ok = True
-            for d in _ROT_PERTURB:
-                wd = width(affinity.rotate(body, d, origin=tuple(centre), use_radians=True), a, lat)
-                if wd is None or wd[0] < w0 - 2e-5:
-                    ok = False
-                    break
-            for sft in _SHIFT_PERTURB if ok else ():
-                wd = width(affinity.translate(body, *(sft * v)), a, lat)
-                if wd is None or wd[0] < w0 - 2e-5:
-                    ok = False
-                    break
-            if ok and w0 < GRIPPER_MAX_OPENING - 0.01:
-                out.append((quality, float(np.hypot(*centre)), float(centre[0]), float(centre[1]), float(a)))
-    out.sort()
-    best = out[0][0] if out else 0
-    return tuple((x, y, a, q) for q, _, x, y, a in out if q == best)  # only the best contacts
-
-
-def world_grasps(shape: str, xy, yaw: float) -> list[tuple[float, float, float, int]]:
-    """`stable_grasps` (else the shape's own grasps, quality 3) for an object at (xy, yaw):
-    world (x, y, closing yaw, contact quality)."""
-    local = stable_grasps(shape) or tuple((*g, 3) for g in SHAPES[shape].grasps)
-    c, s = np.cos(yaw), np.sin(yaw)
-    return [(float(xy[0] + c * gx - s * gy), float(xy[1] + s * gx + c * gy), wrap_angle(ga + yaw), q)
-            for gx, gy, ga, q in local]
-
-
-def _rot(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s], [s, c]])
 
 
 @register_env("RearrangeThenRestore-v1", max_episode_steps=20000)
@@ -404,9 +278,7 @@ class RearrangeThenRestoreEnv(LongHorizonTask):
         self.num_distractors = num_distractors
         self.demand = demand
         self._check_fits(level, self.check_size(size), num_distractors)
-        self._history: dict[tuple, list[dict]] = {}
-        self._last_try: dict | None = None
-        self._dry_executor = None  # plans the oracle's primitives ahead (see `_plans_exist`)
+        self.oracle = RearrangeOracle(self)
         super().__init__(*args, level=level, size=size, **kwargs)
 
     # ------------------------------------------------------------------ size
@@ -549,8 +421,7 @@ class RearrangeThenRestoreEnv(LongHorizonTask):
             "phase": torch.zeros(1, dtype=torch.int64, device=self.device),
             "lost": torch.zeros(1, dtype=torch.bool, device=self.device),
         }
-        self._history = {}  # oracle: the tries of each move
-        self._last_try = None
+        self.oracle.reset()
 
     # ------------------------------------------------------------------ state queries
     def _p(self, name: str) -> np.ndarray:
@@ -644,57 +515,15 @@ class RearrangeThenRestoreEnv(LongHorizonTask):
             "demand_done": as_bool(demand_ok),
         }
 
-    # ------------------------------------------------------------------ oracle
+    # ------------------------------------------------------------------ subgoals and oracle
     def oracle_action(self) -> dict | None:
-        """Closed loop from privileged state: clear occupied goals, targets to their goals, back
-        to their starts, then the L3 demand; None when nothing is left to do.
+        """The next primitive from privileged state (`RearrangeOracle`); None when done."""
+        return self.oracle.next_action()
 
-        Each primitive is planned ahead (`_plans_exist`): the first candidate grasp whose
-        motion plans exist is issued; if the first pending move has none from where the arm
-        stands, another pending move of the same stage goes first (it moves the arm).
-        A move that is still pending after it was issued has failed. The oracle then makes the
-        other pending moves of the same stage first and retries the failed one with another
-        grasp: where the gripper stands tells where it failed (not moved: the way to the pick;
-        back at the pick: the grasp or the way to the place; elsewhere: the object slipped), and
-        the retry changes the closing line, the wrist turn, or both."""
-        if self._last_try is not None:  # where the last primitive left the gripper
-            self._last_try["stage"] = self._failed_stage(self._last_try)
-            self._last_try = None
-        moves = self._pending_moves()
-        if not moves:
-            return None
-        moves.sort(key=lambda m: len(self._history.get(m[0], ())))  # stable: in order otherwise
-        first = None
-        for i, (key, name, dest, yaw, support) in enumerate(moves):
-            history = self._history.setdefault(key, [])
-            # Only the rotate demand checks a yaw: other moves may retry with the yaw a bit off.
-            action, tried, plannable = self._pick_place(name, dest, yaw, support, history,
-                                                        yaw_free=key[0] != "rotate",
-                                                        dry_runs=DRY_RUN_CANDIDATES if i == 0 else 2)
-            first = first or (action, tried, history)
-            if plannable or i + 1 >= DRY_RUN_MOVES:
-                break  # (no move plannable from here: the first one; it may still work)
-        if not plannable:
-            action, tried, history = first
-        tried["tcp"] = self._tcp_xy()
-        history.append(tried)
-        self._last_try = tried
-        return action
-
-    def _tcp_xy(self) -> np.ndarray:
-        return self.agent.tcp.pose.p[0, :2].cpu().numpy().astype(np.float64)
-
-    def _failed_stage(self, tried: dict) -> str:
-        tcp = self._tcp_xy()
-        if np.linalg.norm(tcp - tried["tcp"]) < 0.005:
-            return "pick"  # the arm never left: no way to the pick pose
-        if np.linalg.norm(tcp - tried["pick"]) < 0.03:
-            return "carry"  # grasp missed, or no way to the place pose (object put back)
-        return "slip"  # it got there, the object did not
-
-    def _pending_moves(self) -> list[tuple]:
-        """The moves of the current stage, in order: (key, object, destination origin xy,
-        destination yaw, support object or None)."""
+    def pending_moves(self) -> list[tuple]:
+        """The moves left in the current stage, in the order of the subgoals (see the class
+        docstring): (key, object, destination origin xy, destination yaw, support object or
+        None); empty when the task is done."""
         pos = {n: self._p(n) for n in self._actors}
         phase = int(self.task_state["phase"][0])
         d = self._demand
@@ -742,172 +571,3 @@ class RearrangeThenRestoreEnv(LongHorizonTask):
         grid = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
         gap = (np.linalg.norm(grid[:, None] - c[None], axis=-1) - rr[None] - r).min(axis=1)
         return grid[int(np.argmax(gap))]
-
-    def _finger_clearance(self, xy, closing_yaw: float, obstacles: list[tuple[np.ndarray, float]]) -> float:
-        """Smallest gap between the open fingers around xy (closing along closing_yaw) and an
-        obstacle disc (negative: they would land on it)."""
-        if not obstacles:
-            return np.inf
-        u = np.array([np.cos(closing_yaw), np.sin(closing_yaw)])
-        v = np.array([-u[1], u[0]])
-        c = np.array([o[0] for o in obstacles]) - np.asarray(xy)
-        r = np.array([o[1] for o in obstacles])
-        s, lat = np.abs(c @ u), np.abs(c @ v)
-        ds = np.maximum(0.0, np.maximum(FINGER_INNER - s, s - FINGER_OUTER))
-        dl = np.maximum(0.0, lat - FINGER_HALF_WIDTH)
-        return float(np.min(np.hypot(ds, dl) - r))
-
-    def _pick_place(self, name: str, dest_xy, dest_yaw: float, support: str | None,
-                    history: list[dict], yaw_free: bool = False,
-                    dry_runs: int = DRY_RUN_CANDIDATES) -> tuple[dict, dict, bool]:
-        """A pick_place that puts the ORIGIN of `name` at dest_xy with dest_yaw (modulo the shape's
-        symmetry), with the grasp whose open fingers stay clearest of other objects at both ends;
-        what it tried (pick point, pick closing yaw, wrist turn); and whether its motion plans
-        exist (the first of `dry_runs` candidates whose plans exist is taken).
-
-        Candidates, best first: the stable grasps (`stable_grasps`) at the exact rotation; with
-        `yaw_free`, then those setting the object down up to 60 degrees off dest_yaw; then the
-        shape's own and other centre grasps. A retry (`history` holds the failed tries, each with
-        the stage it failed at) takes the best candidate with a closing line or a wrist turn
-        (place yaw - pick yaw) unlike every tried one: a new line after a slip, else the two
-        alternately."""
-        spec = self._spec[name]
-        shape = self.object_info[name].shape
-        p = self._p(name)
-        cur, cur_yaw = p[:2], self._yaw(name)
-        dest_xy = np.asarray(dest_xy, dtype=np.float64)
-        sym = spec.yaw_symmetry
-        if sym == 0:
-            deltas = [0.0]
-        else:
-            period = 2 * np.pi / sym
-            d0 = (dest_yaw - cur_yaw + period / 2) % period - period / 2
-            deltas = sorted({round(d0 + m * period, 9) for m in range(-sym, sym + 1)
-                             if abs(d0 + m * period) <= np.pi + 1e-9}, key=abs)
-        offsets = RETRY_YAW_OFFSETS if yaw_free and sym != 0 else (0.0,)
-        stable = world_grasps(shape, cur, cur_yaw)
-        centre = stable[0][:2] if stable else (float(cur[0]), float(cur[1]))
-        fallback = [(*g, 3) for g in spec.world_grasps(cur[0], cur[1], cur_yaw)]
-        fallback += [(*centre, wrap_angle(cur_yaw + k * np.pi / 6), 3) for k in range(6)]
-        names = [n for n in self._actors if n != name]
-        others = [(self._p(n)[:2], self._radius[n]) for n in names]
-        place_obstacles = [o for o, n in zip(others, names) if n != support]
-        ws = self.workspace
-        cands = []
-        for tier, grasps in enumerate((stable, fallback)):
-            for gi, (gx, gy, ga, quality) in enumerate(grasps):
-                g = np.array([gx, gy])
-                for oi, off in enumerate(offsets if tier == 0 else (0.0,)):
-                    for di, delta in enumerate(deltas):
-                        delta = delta + off
-                        land = dest_xy + _rot(delta) @ (g - cur)
-                        if not (ws.contains(g) and ws.contains(land)):
-                            continue
-                        clear = min(self._finger_clearance(g, ga, others),
-                                    self._finger_clearance(land, ga + delta, place_obstacles))
-                        # rank: stable before fallback grasps, the exact yaw before offsets, fingers
-                        # clear of other objects, better contacts, more clearance (up to a cap),
-                        # smaller turns, grasps nearer the origin
-                        rank = (tier, oi, clear < 0, quality, -min(clear, CLEARANCE_CAP), di, gi)
-                        cands.append((rank, g, ga, land, delta))
-        if not cands:  # nothing inside the workspace: aim at the first grasp anyway
-            gx, gy, ga, _ = (stable or fallback)[0]
-            g = np.array([gx, gy])
-            cands = [((0,), g, ga, dest_xy + _rot(deltas[0]) @ (g - cur), deltas[0])]
-        cands.sort(key=lambda c: c[0])
-
-        def new_line(a, tried):  # closing yaws are the same line modulo pi
-            return all(abs((a - b + np.pi / 2) % np.pi - np.pi / 2) > RETRY_MIN_YAW_CHANGE for b in tried)
-
-        def new_turn(d, tried):  # the wrist turn between pick and place, modulo 2 pi
-            return all(abs((d - b + np.pi) % (2 * np.pi) - np.pi) > RETRY_MIN_YAW_CHANGE for b in tried)
-
-        order = cands
-        if history:
-            picks, turns = [h["pick_yaw"] for h in history], [h["turn"] for h in history]
-            new_pick = lambda c: new_line(c[2], picks)  # noqa: E731
-            new_rot = lambda c: new_turn(c[4], turns)  # noqa: E731
-            if history[-1].get("stage") == "slip":  # the grasp let it go: grasp it elsewhere
-                wants = [new_pick, new_rot]
-            else:
-                # The primitive picks between a closing yaw and its flip by joint margins over the
-                # whole move, so a plan that failed at the pick can come from the place side:
-                # alternate a new wrist turn (same grasp) and a new grasp line.
-                wants = [new_rot, new_pick] if len(history) % 2 else [new_pick, new_rot]
-            wants.append(lambda c: new_pick(c) or new_rot(c))
-            order = [c for want in wants for c in cands if want(c)]
-            order = list({id(c): c for c in order}.values()) or cands[len(history) % len(cands):]
-        # the first candidate (in that order) whose motion plans exist from where the arm is
-        chosen, plannable = order[0], False
-        for c in order[:dry_runs]:
-            if self._plans_exist(c[1], c[2], c[3], c[2] + c[4]) is not False:
-                chosen, plannable = c, True
-                break
-        _, g, ga, land, delta = chosen
-        tried = {"pick": g, "pick_yaw": ga, "turn": delta}
-        return primitive_action(g, wrap_angle(ga), land, wrap_angle(ga + delta)), tried, plannable
-
-    def _plans_exist(self, xy0, yaw0: float, xy1, yaw1: float) -> bool | None:
-        """Dry run of the pick_place primitive's motion planning from the arm's current joint
-        positions, without simulating: the yaws it would choose, then a plan for each of its
-        moves (above the pick, down, up, above the place, down) from the end of the previous one.
-        False if some move has no plan; None if it cannot tell (not pd_joint_pos, or the
-        primitive's internals changed).
-
-        The primitive chooses a closing yaw or its flip by joint margins and fails when the move
-        it then plans is impossible (about 3 % of moves at 12 targets); this lets the oracle take
-        another grasp before spending a primitive on it."""
-        try:
-            return self._dry_run(np.asarray(xy0, float), float(yaw0), np.asarray(xy1, float), float(yaw1))
-        except Exception:  # noqa: BLE001 - advisory only
-            return None
-
-    def _dry_run(self, xy0, yaw0, xy1, yaw1) -> bool:
-        from cotd_maniskill import primitives as P
-
-        if self.control_mode != "pd_joint_pos":
-            return None
-        if self._dry_executor is None or self._dry_executor.robot is not self.agent.robot:
-            self._dry_executor = P.PrimitiveExecutor(self)
-        ex = self._dry_executor
-        m = ex.motion
-        found = ex._object_at(xy0)
-        if found is None:
-            return False
-        actor, top, bottom = found
-        grasp_z = max(top - P.PICK_DEPTH, bottom + 0.004)
-        support_z, _ = ex._raycast_down(xy1, skip=set(actor._objs))
-        place_z = support_z + P.PLACE_CLEARANCE + (grasp_z - bottom)
-        transit_z = max(P.TRANSIT_HEIGHT, top + 0.06, place_z + 0.06)
-        mesh = actor.get_first_collision_mesh(to_world_frame=True)
-        delta = yaw1 - yaw0
-
-        def waypoints(yaw_pick, yaw_place):
-            shift = P._finger_center_shift(mesh, xy0, yaw_pick, grasp_z)
-            p0, p1 = xy0 + shift * P._axis(yaw_pick), xy1 + shift * P._axis(yaw_place)
-            return [((*p0, transit_z), yaw_pick, True), ((*p0, grasp_z), yaw_pick, False),
-                    ((*p0, transit_z), yaw_pick, False), ((*p1, transit_z), yaw_place, True),
-                    ((*p1, place_z), yaw_place, False)]
-
-        candidates = []
-        for yaw_pick in (P.wrap_angle(yaw0), P.wrap_angle(yaw0 + np.pi)):  # the primitive's first try
-            candidates.append((yaw_pick, P.wrap_angle(yaw_pick + delta)))
-            if P._looks_same_turned_by_pi(self, actor):
-                candidates.append((yaw_pick, P.wrap_angle(yaw_pick + delta + np.pi)))
-        chosen = ex._best_yaws(candidates, lambda a, b: [(xyz, yaw) for xyz, yaw, _ in waypoints(a, b)])
-        if chosen is None:
-            return True  # the primitive turns the grasp by 90 / 45 degrees then: cannot tell
-        q = m.qpos()
-        dt = self.control_timestep
-        for xyz, yaw, transit in waypoints(*chosen):
-            pose = P.top_down_pose(xyz, yaw)
-            result = m.planner.plan_screw(pose, q, time_step=dt, wrt_world=True)
-            if result["status"] == "Success":
-                path = m._land(result["position"], pose, q, dt)
-            else:
-                path = m._joint_line(q, pose, P.TRANSIT_FLOOR) if transit else m._ik_line(q, pose)
-                if path is None:
-                    return False
-            q = q.copy()
-            q[m.arm_idx] = path[-1]
-        return True
