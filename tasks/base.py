@@ -24,7 +24,6 @@ import numpy as np
 import torch
 
 from cotd_maniskill.assets.partitions import LEVELS, Partition, check_level, load_partition
-from cotd_maniskill.primitives import primitive_action  # noqa: F401  (re-exported for the tasks)
 from cotd_maniskill.prompt import MultimodalPrompt, PromptAsset, render_asset
 from cotd_maniskill.tabletop_env import ObjectSpec, TabletopEnv
 
@@ -227,19 +226,6 @@ class LongHorizonTask(TabletopEnv):
 
     def _get_obs_extra(self, info: dict):
         return {}
-
-
-def wrap_angle(a: float) -> float:
-    return float((a + np.pi) % (2 * np.pi) - np.pi)
-
-
-def yaw_error(a: float, b: float, symmetry: int) -> float:
-    """|a - b| modulo the shape's n-fold yaw symmetry (0 = any yaw is the same)."""
-    if symmetry == 0:
-        return 0.0
-    period = 2 * np.pi / symmetry
-    d = (a - b) % period
-    return float(min(d, period - d))
 
 
 def as_bool(flag) -> torch.Tensor:

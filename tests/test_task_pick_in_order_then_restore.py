@@ -16,9 +16,9 @@ from cotd_maniskill.assets.partitions import load_partition
 from cotd_maniskill.assets.shapes import ALL_SHAPES
 from cotd_maniskill.workspace import WORKSPACE
 from tasks import TASKS
-from tasks.base import yaw_error
+from tasks.geometry import yaw_error
 from tasks.oracle import make_task_env, run_oracle
-from tasks.pick_in_order_then_restore import (
+from tasks.pick_in_order_then_restore.env import (
     CELL_GAP,
     POSITION_TOLERANCE,
     YAW_TOLERANCE,
@@ -326,7 +326,7 @@ def test_l3_demand_in_prompt_and_checked(env_l3):
 
 def test_l3_angles_and_object_container_pairs():
     from cotd_maniskill.assets.shapes import CONTAINERS, SHAPES
-    from tasks.pick_in_order_then_restore import pair_feasible
+    from tasks.pick_in_order_then_restore.oracle import pair_feasible
 
     for shape, spec in SHAPES.items():
         angles = l3_angles(shape)

@@ -13,7 +13,7 @@ import pytest
 import tasks
 from cotd_maniskill.assets.partitions import load_partition
 from cotd_maniskill.assets.shapes import SHAPES
-from tasks.base import yaw_error
+from tasks.geometry import yaw_error
 from tasks.oracle import make_task_env, run_oracle
 from tasks.rearrange_then_restore import env as R
 from tasks.rearrange_then_restore.oracle import stable_grasps
