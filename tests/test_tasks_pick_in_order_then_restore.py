@@ -1,5 +1,7 @@
-"""PickInOrderThenRestore-v1: success rules against hand-set scenes, the oracle, determinism,
-state round-trips, the prompt, levels and bad input.
+"""PickInOrderThenRestore-v1 (`tasks.pick_in_order_then_restore`): success rules against
+hand-set scenes, the container grid, the oracle's picks, the prompt, L2 / L3 and the task's own
+bad input. What every task keeps (oracle solves, determinism, state round trip, levels, sizes)
+is tested in tests/test_tasks.py.
 
 One env per level (and one at the largest size) is built for the module and reused across
 seeds with `reset(seed=...)`: env creation costs about a second.
@@ -17,7 +19,7 @@ from cotd_maniskill.assets.shapes import ALL_SHAPES
 from cotd_maniskill.workspace import WORKSPACE
 from tasks import TASKS
 from tasks.geometry import yaw_error
-from tasks.oracle import make_task_env, run_oracle
+from tasks.oracle import make_task_env
 from tasks.pick_in_order_then_restore.env import (
     CELL_GAP,
     POSITION_TOLERANCE,
@@ -33,28 +35,28 @@ TASK = "PickInOrderThenRestore-v1"
 
 @pytest.fixture(scope="module")
 def env():
-    e = make_task_env(TASK, level="train")
+    e = make_task_env(TASK, level="train", camera_size=128)  # small objects: ~3 px at 64 px
     yield e
     e.close()
 
 
 @pytest.fixture(scope="module")
 def env_l3():
-    e = make_task_env(TASK, level="L3")
+    e = make_task_env(TASK, level="L3", camera_size=32)
     yield e
     e.close()
 
 
 @pytest.fixture(scope="module")
 def env_l2():
-    e = make_task_env(TASK, level="L2")
+    e = make_task_env(TASK, level="L2", camera_size=32)
     yield e
     e.close()
 
 
 @pytest.fixture(scope="module")
 def env_big():
-    e = make_task_env(TASK, level="train", size=PickInOrderThenRestoreEnv.max_size_that_fits())
+    e = make_task_env(TASK, level="train", size=PickInOrderThenRestoreEnv.max_size_that_fits(), camera_size=32)
     yield e
     e.close()
 
@@ -78,12 +80,9 @@ def phase(base) -> int:
 
 
 # ------------------------------------------------------------------ registration and docs
-def test_registered_with_documented_class():
+def test_registered():
     assert TASKS[TASK] is PickInOrderThenRestoreEnv
     assert TASK in gym.registry
-    doc = PickInOrderThenRestoreEnv.__doc__
-    for section in ("**Task Description:**", "**Randomizations:**", "**Success Conditions:**", "**Subgoals:**"):
-        assert section in doc
     assert PickInOrderThenRestoreEnv.PROMPT_TEMPLATE == (
         "Put {object} into {container_1} then {container_2}. Finally restore it into its original container.")
 
@@ -192,51 +191,15 @@ def test_layout_grid_geometry(env_big):
                 assert gap >= CELL_GAP - 1e-6
 
 
-# ------------------------------------------------------------------ oracle
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_oracle_solves_train(env, seed):
-    r = run_oracle(env, seed)
-    assert r.success, r.failure
-    assert len(r.primitive_infos) == r.num_keyframes == env.unwrapped.horizon == 3
-
-
-@pytest.mark.parametrize("seed", [0, 1])
-def test_oracle_solves_l3(env_l3, seed):
-    r = run_oracle(env_l3, seed)
-    assert r.success, r.failure
-    assert len(r.primitive_infos) == r.num_keyframes == env_l3.unwrapped.horizon == 3
-
-
-def test_oracle_solves_largest_size(env_big):
-    r = run_oracle(env_big, 0)
+# ------------------------------------------------------------------ budget and the oracle's picks
+def test_budget_and_prompt_at_the_largest_size(env_big):
+    env_big.reset(seed=0)
     base = env_big.unwrapped
-    assert r.success, r.failure
-    assert len(r.primitive_infos) == r.num_keyframes == base.horizon == 7
-    assert base.max_primitives == 8
+    assert base.horizon == 7 and base.max_primitives == 8  # VIMA's K + 2
     assert base.prompt.text == prompt_template(6)
 
 
-# ------------------------------------------------------------------ determinism and state
-def _poses(base):
-    return {a.name: a.pose.raw_pose[0].numpy().copy() for a in base.scene_objects}
-
-
-def test_same_seed_same_scene_prompt_and_oracle(env):
-    env.reset(seed=11)
-    base = env.unwrapped
-    poses, text, meta = _poses(base), base.prompt.text, base.episode.meta()
-    r1 = run_oracle(env, 11)
-    env.reset(seed=11)
-    assert base.episode.meta() == meta and base.prompt.text == text
-    p2 = _poses(base)
-    assert poses.keys() == p2.keys() and all(np.array_equal(poses[k], p2[k]) for k in poses)
-    r2 = run_oracle(env, 11)
-    assert r1.success and r1.actions == r2.actions and r1.keyframe_steps == r2.keyframe_steps
-    env.reset(seed=12)
-    assert base.episode.meta() != meta
-
-
-def test_state_dict_round_trip_mid_episode(env):
+def test_next_pick_is_not_a_null_move_and_repeats_until_acted_on(env):
     env.reset(seed=13)
     base = env.unwrapped
     env.step(base.oracle_action())
@@ -249,20 +212,6 @@ def test_state_dict_round_trip_mid_episode(env):
     across = np.array([-np.sin(yaw0), np.cos(yaw0)]) @ (a["pose0_position"] - m[:2, 3])
     line = abs((yaw0 - np.arctan2(m[1, 1], m[0, 1]) + np.pi / 2) % np.pi - np.pi / 2)
     assert abs(across) >= 0.0025 or line >= np.deg2rad(2)
-    state = base.get_state_dict()
-    poses = _poses(base)
-    env.step(base.oracle_action())
-    assert phase(base) == 2
-    base.set_state_dict(state)
-    assert phase(base) == 1
-    p2 = _poses(base)
-    assert all(np.allclose(poses[k], p2[k], atol=1e-6) for k in poses)
-    info = base.evaluate()
-    assert phase(base) == 1 and not info["success"][0] and not info["fail"][0]
-    # the oracle carries on from the restored phase
-    for _ in range(2):
-        _, _, _, _, info = env.step(base.oracle_action())
-    assert bool(info["success"][0])
 
 
 # ------------------------------------------------------------------ prompt
@@ -348,14 +297,3 @@ def test_train_and_l1_place_differently(env):
     finally:
         base.level = "train"
     assert l1_meta["poses"] != train_meta["poses"]
-
-
-# ------------------------------------------------------------------ bad input
-def test_bad_input_is_refused():
-    with pytest.raises(ValueError, match="valid levels: train, L1, L2, L3"):
-        gym.make(TASK, level="L9")
-    for size in (0, 9):
-        with pytest.raises(ValueError, match=r"valid range is \[1, 8\]"):
-            gym.make(TASK, size=size)
-    with pytest.raises(ValueError, match="the maximum that fits is 6"):
-        gym.make(TASK, size=7)

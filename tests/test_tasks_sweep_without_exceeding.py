@@ -1,5 +1,7 @@
-"""SweepWithoutExceeding-v1: success rules on hand-made scenes, the oracle, determinism, state
-round trips, the prompt, levels and bad input.
+"""SweepWithoutExceeding-v1 (`tasks.sweep_without_exceeding`): success rules on hand-made
+scenes, the oracle's two-layer sweep, a restored scene after a latched failure,
+the prompt, levels and the task's own bad input. What every task keeps (oracle solves,
+determinism, state round trip, levels, sizes) is tested in tests/test_tasks.py.
 
 Two envs are built for the module (train and L3, default size) plus one at a larger size for a
 single oracle rollout; each is reused across seeds with `reset(seed=...)`. Hand-made scenes set
@@ -90,14 +92,11 @@ def executed(rollout) -> int:
 
 
 # --------------------------------------------------------------------------------------------- #
-# registration, docstring
+# registration
 # --------------------------------------------------------------------------------------------- #
-def test_registered_and_documented():
+def test_registered():
     assert tasks.TASKS[TASK] is SweepWithoutExceeding
     assert SweepWithoutExceeding.ROBOT == "panda_spatula"
-    doc = SweepWithoutExceeding.__doc__
-    for section in ("**Task Description:**", "**Randomizations:**", "**Success Conditions:**", "**Subgoals:**"):
-        assert section in doc
     lo, hi = SweepWithoutExceeding.SIZE_RANGE
     assert lo == 1 and hi >= 5
     assert 5 <= SweepWithoutExceeding.max_size_that_fits() < hi
@@ -106,14 +105,6 @@ def test_registered_and_documented():
 # --------------------------------------------------------------------------------------------- #
 # success rules on hand-made scenes
 # --------------------------------------------------------------------------------------------- #
-def test_not_solved_right_after_reset(env):
-    for seed in range(4):
-        env.reset(seed=seed)
-        f = flags(env.unwrapped)
-        assert not f["success"] and not f["fail"], (seed, f)
-        assert not any(v for k, v in f.items() if k.startswith("fail_"))
-
-
 def test_exact_count_then_too_many_is_latched(env):
     find_seed(env, lambda ex: ex["quantifier"] == "one" and ex["num_blocks"] >= 2)
     b = env.unwrapped
@@ -262,24 +253,8 @@ def test_l3_demand_line_up_against_the_line(env_l3):
 # --------------------------------------------------------------------------------------------- #
 # the oracle
 # --------------------------------------------------------------------------------------------- #
-@pytest.mark.parametrize("seed", [0, 2, 11])
-def test_oracle_solves_train(env, seed):
-    r = run_oracle(env, seed)
-    assert r.success, r.failure
-    assert executed(r) == env.unwrapped.horizon == r.horizon == r.num_keyframes
-    assert env.unwrapped.horizon <= env.unwrapped.max_primitives
-
-
-@pytest.mark.parametrize("seed", [0, 1])
-def test_oracle_solves_l3(env_l3, seed):
-    r = run_oracle(env_l3, seed)
-    assert r.success, r.failure
-    assert executed(r) == env_l3.unwrapped.horizon
-    assert bool(env_l3.unwrapped.evaluate()["lined_up"][0])
-
-
-def test_oracle_solves_a_larger_size():
-    e = make_task_env(TASK, level="train", size=4, quantifier="all", camera_size=128)
+def test_oracle_sweeps_two_layers():
+    e = make_task_env(TASK, level="train", size=4, quantifier="all", camera_size=32)
     try:
         r = run_oracle(e, 3)
         assert e.unwrapped.horizon == 4
@@ -290,29 +265,9 @@ def test_oracle_solves_a_larger_size():
 
 
 # --------------------------------------------------------------------------------------------- #
-# determinism and state
+# state
 # --------------------------------------------------------------------------------------------- #
-def test_same_seed_same_scene_prompt_and_oracle(env):
-    seed = 2
-    runs = []
-    for _ in range(2):
-        env.reset(seed=seed)
-        b = env.unwrapped
-        poses = {a.name: a.pose.raw_pose[0].numpy().copy() for a in b.scene_objects}
-        text, meta = b.prompt.text, b.episode.meta()
-        r = run_oracle(env, seed)
-        runs.append((poses, text, meta, r.actions))
-    (p1, t1, m1, a1), (p2, t2, m2, a2) = runs
-    assert p1.keys() == p2.keys()
-    for k in p1:
-        np.testing.assert_array_equal(p1[k], p2[k])
-    assert t1 == t2 and m1 == m2
-    assert a1 == a2 and len(a1) >= 1
-    env.reset(seed=seed + 1)
-    assert env.unwrapped.episode.meta() != m1
-
-
-def test_state_dict_round_trip_mid_episode(env):
+def test_restore_undoes_a_latched_failure_and_refreshes_the_oracle(env):
     seed = find_seed(env, lambda ex: ex["num_to_sweep"] >= 2)
     b = env.unwrapped
     env.step(b.oracle_action())
@@ -417,16 +372,7 @@ def test_l3_prompt_carries_the_demand():
 # --------------------------------------------------------------------------------------------- #
 # bad input
 # --------------------------------------------------------------------------------------------- #
-def test_bad_input_is_refused():
-    with pytest.raises(ValueError, match="valid levels: train, L1, L2, L3"):
-        SweepWithoutExceeding(level="L9")
-    with pytest.raises(ValueError, match=r"valid range is \[1, 8\]"):
-        SweepWithoutExceeding(size=0)
-    with pytest.raises(ValueError, match=r"valid range is \[1, 8\]"):
-        SweepWithoutExceeding(size=9)
-    fits = SweepWithoutExceeding.max_size_that_fits()
-    with pytest.raises(ValueError, match=f"maximum that fits is {fits}"):
-        SweepWithoutExceeding(size=fits + 1)
+def test_bad_quantifier_and_robot_are_refused():
     with pytest.raises(ValueError, match="valid quantifiers: any, one, two, three, all"):
         SweepWithoutExceeding(quantifier="some")
     with pytest.raises(ValueError, match="only num_blocks=2"):

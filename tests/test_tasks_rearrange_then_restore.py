@@ -1,8 +1,10 @@
-"""RearrangeThenRestore-v1: success checks against hand-set scenes, oracle, determinism, state
-round trip, prompt, levels and bad input.
+"""RearrangeThenRestore-v1 (`tasks.rearrange_then_restore`): success checks against hand-set
+scenes, the layout sampler, the grasps, the oracle's distractor and L3 moves, the prompt, L2 and
+the task's own bad input. What every task keeps (oracle solves, determinism, state round trip,
+levels, sizes) is tested in tests/test_tasks.py.
 
-Envs are built once per module (creation costs seconds) and reused across seeds with
-`env.reset(seed=...)`; the success checks set poses directly and call `evaluate()`.
+Envs are built once per module and reused across seeds with `env.reset(seed=...)`; the success
+checks set poses directly and call `evaluate()`.
 """
 
 from __future__ import annotations
@@ -26,14 +28,14 @@ TASK = "RearrangeThenRestore-v1"
 # --------------------------------------------------------------------------------------------- #
 @pytest.fixture(scope="module")
 def env():
-    e = make_task_env(TASK, level="train", camera_size=64)
+    e = make_task_env(TASK, level="train", camera_size=32)
     yield e
     e.close()
 
 
 @pytest.fixture(scope="module")
 def env_l3():
-    e = make_task_env(TASK, level="L3", camera_size=64)
+    e = make_task_env(TASK, level="L3", camera_size=32)
     yield e
     e.close()
 
@@ -89,28 +91,16 @@ def demand_is(kind, n=None):
 # --------------------------------------------------------------------------------------------- #
 # registration, bad input
 # --------------------------------------------------------------------------------------------- #
-def test_registered_with_docstring():
+def test_registered():
     cls = tasks.TASKS[TASK]
     assert cls is R.RearrangeThenRestoreEnv and cls.ROBOT == "panda"
-    for section in ("**Task Description:**", "**Randomizations:**", "**Success Conditions:**", "**Subgoals:**"):
-        assert section in cls.__doc__
     assert cls.PROMPT_TEMPLATE == "Rearrange objects to this setup {scene} and then restore."
     assert cls.SIZE_RANGE[0] == 1 and cls.max_size_that_fits() >= 6
     assert cls.SIZE_RANGE[1] > cls.max_size_that_fits()  # so "does not fit" is a distinct answer
 
 
-def test_bad_input():
-    with pytest.raises(ValueError, match="valid levels: train, L1, L2, L3"):
-        make_task_env(TASK, level="L9")
-    lo, hi = R.RearrangeThenRestoreEnv.SIZE_RANGE
-    for bad in (0, hi + 1):
-        with pytest.raises(ValueError, match=rf"valid range is \[{lo}, {hi}\]"):
-            make_task_env(TASK, size=bad)
+def test_bad_demand_and_distractors():
     fits = R.RearrangeThenRestoreEnv.max_size_that_fits()
-    with pytest.raises(ValueError, match=f"maximum that fits is {fits}"):
-        make_task_env(TASK, size=fits + 1)
-    with pytest.raises(ValueError, match="must be an integer"):
-        make_task_env(TASK, size=2.5)
     with pytest.raises(ValueError, match="valid demands: rotate, stack"):
         make_task_env(TASK, level="L3", demand="juggle")
     with pytest.raises(ValueError, match="L3"):
@@ -313,7 +303,7 @@ def test_l3_stack_check(env_l3, n):
 
 
 # --------------------------------------------------------------------------------------------- #
-# oracle, determinism, state
+# the oracle
 # --------------------------------------------------------------------------------------------- #
 def _check_rollout(rollout):
     assert rollout.success, rollout.failure
@@ -321,24 +311,16 @@ def _check_rollout(rollout):
     assert executed == len(rollout.primitive_infos) == rollout.horizon == rollout.num_keyframes
 
 
-def test_oracle_solves_train_and_is_deterministic(env):
-    seeds = [find_seed(env, lambda b: b.episode.extra["num_targets"] == 3),
-             find_seed(env, lambda b: b.episode.extra["conflicts"])]  # a distractor on a goal
-    rollouts = [run_oracle(env, seed) for seed in seeds]
-    for rollout in rollouts:
-        _check_rollout(rollout)
-    poses_a = np.array([env.unwrapped._p(n) for n in env.unwrapped._actors])
-    # same seed after another episode: same scene, prompt and oracle trajectory
-    env.reset(seed=seeds[1])
-    ep = env.unwrapped.episode
-    start_a, text_a, assets_a = dict(ep.poses), env.unwrapped.prompt.text, dict(ep.assets)
-    env.reset(seed=seeds[0])
-    env.reset(seed=seeds[1])
-    ep = env.unwrapped.episode
-    assert ep.poses == start_a and env.unwrapped.prompt.text == text_a and ep.assets == assets_a
-    again = run_oracle(env, seeds[1])
-    assert again.actions == rollouts[1].actions
-    np.testing.assert_allclose(np.array([env.unwrapped._p(n) for n in env.unwrapped._actors]), poses_a, atol=1e-6)
+def test_oracle_moves_a_distractor_off_a_goal_first(env):
+    seed = find_seed(env, lambda b: b.episode.extra["conflicts"])
+    base = env.unwrapped
+    conflicts = base.episode.extra["conflicts"]
+    assert all(key[0] == "spot" and name in conflicts for key, name, *_ in base.pending_moves())
+    starts = np.array([base.episode.poses[d][:2] for d in conflicts])
+    rollout = run_oracle(env, seed)
+    _check_rollout(rollout)
+    first_pick = np.array(rollout.actions[0]["pose0_position"])
+    assert np.linalg.norm(starts - first_pick, axis=1).min() < 0.05  # a distractor is picked first
 
 
 def test_oracle_solves_l3(env_l3):
@@ -348,39 +330,6 @@ def test_oracle_solves_l3(env_l3):
         _check_rollout(rollout)
         assert env_l3.unwrapped.horizon == 2 * env_l3.unwrapped.episode.extra["num_targets"] + \
             len(env_l3.unwrapped.episode.extra["conflicts"]) + 1
-
-
-def test_oracle_solves_larger_size():
-    env = make_task_env(TASK, level="L1", size=4, camera_size=64)
-    try:
-        rollout = run_oracle(env, 7)
-        _check_rollout(rollout)
-        assert env.unwrapped.horizon == 8
-    finally:
-        env.close()
-
-
-def test_state_round_trip_mid_episode(env):
-    seed = find_seed(env, lambda b: b.episode.extra["num_targets"] == 1 and not b.episode.extra["conflicts"])
-    base = env.unwrapped
-    env.step(base.oracle_action())  # target -> goal: phase 1
-    assert int(base.task_state["phase"][0]) == R.MATCHED
-    state = base.get_state_dict()
-    poses = {n: base._p(n) for n in base._actors}
-    _, _, _, _, info = env.step(base.oracle_action())  # goal -> start: solved
-    assert bool(info["success"][0]) and int(base.task_state["phase"][0]) == R.RESTORED
-    base.set_state_dict(state)
-    assert int(base.task_state["phase"][0]) == R.MATCHED
-    for n, p in poses.items():
-        np.testing.assert_allclose(base._p(n), p, atol=1e-6)
-    assert not bool(base.evaluate()["success"][0])
-    # into a freshly reset env of the same seed
-    env.reset(seed=seed)
-    assert int(base.task_state["phase"][0]) == R.REARRANGING
-    base.set_state_dict(state)
-    assert int(base.task_state["phase"][0]) == R.MATCHED
-    for n, p in poses.items():
-        np.testing.assert_allclose(base._p(n), p, atol=1e-6)
 
 
 # --------------------------------------------------------------------------------------------- #
@@ -440,7 +389,7 @@ def test_prompt_l3_demands(env_l3):
 
 
 def test_l2_uses_swapped_textures():
-    env = make_task_env(TASK, level="L2", size=3, num_distractors=1, camera_size=64)
+    env = make_task_env(TASK, level="L2", size=3, num_distractors=1, camera_size=32)
     try:
         l2, train = load_partition("L2"), load_partition("train")
         for seed in range(6):
