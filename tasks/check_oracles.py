@@ -127,6 +127,8 @@ def main(argv=None):
     finally:
         if pool is not None:
             pool.terminate()
+        for env in _run_one.__dict__.pop("envs", {}).values():  # this process's (--workers 1)
+            env.close()
 
     print(f"\n{'task':28s} {'level':5s} {'size':>7s} {'success':>9s} {'rate':>7s} {'keyframes':>9s} "
           f"{'prims':>6s} {'s/ep':>6s}")
