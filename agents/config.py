@@ -61,6 +61,8 @@ import typing
 from dataclasses import MISSING, dataclass, field, fields, replace
 from typing import Any, ClassVar, Union
 
+from agents.samplers import SAMPLERS
+
 
 # ------------------------------------------------------------------------------ base class
 class ConfigBase:
@@ -292,9 +294,10 @@ class PromptEncoderConfig(ConfigBase):
     `text_encoder_path`: a local directory with a pretrained T5 (t5-small/base/large; the
     encoder of a T5ForConditionalGeneration is fine) and its tokenizer, loaded without network;
     the `d_model`...`d_kv` fields are then ignored. Without it a T5 encoder of those sizes is
-    trained from scratch with a tokenizer built offline from the task packs' prompt words (plus
-    the lines of `vocab_file`, if given), or loaded from `tokenizer_path` (a directory written by
-    `save_pretrained`, e.g. next to a checkpoint)."""
+    trained from scratch with a tokenizer loaded from `tokenizer_path` (a directory written by
+    `save_pretrained`: `agents.train` builds one from the training data's prompts, plus the lines
+    of `vocab_file` if given, into RUN/tokenizer and points here), else built offline from
+    `agents.tokenizer.FALLBACK_CORPUS` (plus `vocab_file`)."""
 
     part: ClassVar[str] = "prompt_encoder"
     embed_dim: int = 768
@@ -585,18 +588,15 @@ class DataConfig(ConfigBase):
             self._fail("residual_threshold", f"must be >= 0, got {self.residual_threshold!r}")
 
 
-SAMPLERS = ("ddim", "dpm++")
-
-
 @dataclass
 class InferenceConfig(ConfigBase):
-    """The closed loop of `CoTDiffusionPolicy.act`: the planner's sampler (§E.1: DDIM, 50 steps;
-    DPM-Solver++ as the faster option) run on the EMA weights (`use_ema`), the guidance scale
-    being `planner.guidance_scale`; the loop stops when the progress head's done probability
-    reaches `done_threshold` (not before `min_subgoals` subgoals were drawn: a chain has at least
-    one step, and in the "... then restore" tasks the first scene equals the last, x_0 = x_K, so
-    done is ambiguous there), or after `max_subgoals` subgoals (None: no limit). `seed` seeds the
-    sampling noise at every `reset`."""
+    """The closed loop of `CoTDiffusionPolicy.act`: the planner's sampler (a name registered in
+    `agents.samplers.SAMPLERS`; §E.1: DDIM, 50 steps; DPM-Solver++ as the faster option) run on
+    the EMA weights (`use_ema`), the guidance scale being `planner.guidance_scale`; the loop stops
+    when the progress head's done probability reaches `done_threshold` (not before `min_subgoals`
+    subgoals were drawn: a chain has at least one step, and in the "... then restore" tasks the
+    first scene equals the last, x_0 = x_K, so done is ambiguous there), or after `max_subgoals`
+    subgoals (None: no limit). `seed` seeds the sampling noise at every `reset`."""
 
     part: ClassVar[str] = "inference"
     sampler: str = "ddim"

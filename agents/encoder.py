@@ -154,7 +154,8 @@ class PromptEncoder(nn.Module):
 
     @staticmethod
     def _make_tokenizer(cfg: PromptEncoderConfig):
-        """The tokenizer: `tokenizer_path`, else the pretrained T5's, else built offline."""
+        """The tokenizer: `tokenizer_path` (a training run's, built from its data), else the
+        pretrained T5's, else built offline from the fallback corpus (`agents.tokenizer`)."""
         path = cfg.tokenizer_path or cfg.text_encoder_path
         if path is not None:
             return load_tokenizer(path)

@@ -29,16 +29,20 @@ trainer after each planner step (`update_ema`) and used by `act` (`inference.use
 Checkpoints (`save_pretrained`): config.json (the whole `CoTDiffusionConfig`), model.safetensors
 (every weight, the EMA copy and the action normaliser's statistics included; written with
 `safetensors.torch.save_model` because the object encoder is shared and T5 ties its
-embeddings), tokenizer/ (the prompt tokenizer) and normalizer.json (a readable copy of the
-normaliser's statistics; the weights file is what is loaded). `from_pretrained(path)` needs
-nothing else, except the pretrained T5 directory when the config names one
-(`prompt_encoder.text_encoder_path`).
+embeddings), tokenizer/ (the prompt tokenizer), samplers.json (the full scheduler config of
+every registered sampler, `agents.samplers`: the checkpoint samples with these, whatever the
+code's settings become) and normalizer.json (a readable copy of the normaliser's statistics; the
+weights file is what is loaded). `from_pretrained(path)` needs nothing else, except the
+pretrained T5 directory when the config names one (`prompt_encoder.text_encoder_path`). A
+checkpoint without samplers.json (saved before it was written) loads with a warning and samples
+with the settings of that time (`agents.samplers.LEGACY_SETTINGS`).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -47,12 +51,13 @@ import torch
 from safetensors.torch import load_model, save_model
 from torch import nn
 
+from agents import samplers
 from agents.alignment import AlignmentModel
 from agents.config import CoTDiffusionConfig
 from agents.ema import make_ema
 from agents.low_level import LowLevelPolicy
 from agents.planner import VisualPlanner, forward_backward_batch, planner_condition
-from agents.samplers import sample
+from agents.sampling import sample
 
 STAGES = ("align", "planner", "low-level")
 #: The config part that holds each stage's optimiser (`<part>.optim`).
@@ -67,6 +72,7 @@ CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 TOKENIZER_DIR = "tokenizer"
 NORMALIZER_NAME = "normalizer.json"
+SAMPLERS_NAME = "samplers.json"
 
 
 def check_stage(stage: str) -> str:
@@ -92,6 +98,8 @@ class CoTDiffusionPolicy(nn.Module):
         self.planner_ema = make_ema(self.planner, cfg.planner.optim.ema_decay)
         self.planner_ema.requires_grad_(False)
         self.low_level = LowLevelPolicy(cfg.low_level)
+        # {sampler: diffusers scheduler config}: the code's settings now; a checkpoint's when loaded
+        self.scheduler_configs: dict[str, dict[str, Any]] = samplers.scheduler_configs(cfg.planner)
         # parameters frozen by the config (e.g. a pretrained T5 with freeze_text_encoder) stay frozen
         self._frozen = {name for name, p in self.named_parameters() if not p.requires_grad}
         self._loop: dict[str, Any] | None = None
@@ -218,22 +226,65 @@ class CoTDiffusionPolicy(nn.Module):
         if says_done or (limit is not None and loop["subgoals"] >= limit):
             self.last_info["done"] = True
             return None
-        planner = self.planner_ema.module if cfg.inference.use_ema else self.planner
         cond, cond_mask = planner_condition(loop["prompt_tokens"], loop["prompt_mask"], z)
-        subgoal = sample(planner, o["rgb"], cond, cond_mask, sampler=cfg.inference.sampler,
-                         steps=cfg.inference.sampling_steps, generator=loop["generator"])
+        subgoal = self.subgoal(o["rgb"], cond, cond_mask, generator=loop["generator"])
         action = self.low_level.act(o["rgb"], subgoal, o["end_effector"], generator=loop["generator"])
         loop["subgoals"] += 1
         self.last_subgoal = subgoal[0]
         self.last_info.update(done=False, subgoals=loop["subgoals"])
         return action[0].float().cpu().numpy()
 
+    @torch.no_grad()
+    def subgoal(self, rgb: torch.Tensor, cond: torch.Tensor, cond_mask: torch.Tensor,
+                generator: torch.Generator | None = None, sampler: str | None = None,
+                steps: int | None = None) -> torch.Tensor:
+        """The next subgoal image (uint8 (B, V, 3, H, W)) from the current one `rgb` under the
+        planner condition (`planner_condition`), as `act` draws it: the EMA planner when
+        `inference.use_ema`, `sampler` (default `inference.sampler`) with this policy's scheduler
+        config of it, `steps` (default `inference.sampling_steps`), `planner.guidance_scale`."""
+        inference = self.cfg.inference
+        sampler = inference.sampler if sampler is None else sampler
+        return sample(self.acting_planner, rgb, cond, cond_mask, sampler=sampler,
+                      steps=inference.sampling_steps if steps is None else steps, generator=generator,
+                      scheduler_config=self.scheduler_config(sampler))
+
+    @property
+    def acting_planner(self) -> VisualPlanner:
+        """The planner `act` samples with: the EMA copy when `inference.use_ema`."""
+        return self.planner_ema.module if self.cfg.inference.use_ema else self.planner
+
+    def scheduler_config(self, sampler: str) -> dict[str, Any]:
+        """The scheduler config this policy samples `sampler` with: its checkpoint's, or, for a
+        sampler registered after the checkpoint was saved, the code's settings now."""
+        samplers.get_sampler(sampler)
+        if sampler not in self.scheduler_configs:
+            self.scheduler_configs[sampler] = samplers.scheduler_config(self.cfg.planner, sampler)
+        return self.scheduler_configs[sampler]
+
+    def load_scheduler_configs(self, path: str | os.PathLike) -> None:
+        """Take the scheduler configs of the checkpoint directory `path` (its samplers.json); a
+        checkpoint without one gets the settings of the time before it was written, with a warning."""
+        file = Path(path) / SAMPLERS_NAME
+        if not file.exists():
+            warnings.warn(f"{path}: no {SAMPLERS_NAME} (a checkpoint saved before the sampler settings were "
+                          f"kept with the weights): sampling with the settings of that time "
+                          f"(agents.samplers.LEGACY_SETTINGS)", stacklevel=2)
+            self.scheduler_configs = samplers.legacy_scheduler_configs(self.cfg.planner)
+            return
+        saved = json.loads(file.read_text())
+        if not isinstance(saved, dict):
+            raise ValueError(f"{file}: expected {{sampler name: scheduler config}}, got {type(saved).__name__}")
+        for name, config in saved.items():
+            samplers.check_scheduler_config(config, self.cfg.planner, f"{file}, sampler {name!r}")
+        self.scheduler_configs = saved
+
     # ------------------------------------------------------------------ checkpoints
     def save_pretrained(self, path: str | os.PathLike) -> Path:
-        """Write config.json, model.safetensors, tokenizer/ and normalizer.json into `path`."""
+        """Write config.json, model.safetensors, tokenizer/, samplers.json and normalizer.json into `path`."""
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
         self.cfg.save(path / CONFIG_NAME)
+        (path / SAMPLERS_NAME).write_text(json.dumps(self.scheduler_configs, indent=2, sort_keys=True) + "\n")
         save_model(self, str(path / WEIGHTS_NAME))
         self.alignment.encoder.prompt.tokenizer.save_pretrained(path / TOKENIZER_DIR)
         norm = self.low_level.normalizer
@@ -245,7 +296,8 @@ class CoTDiffusionPolicy(nn.Module):
 
     @classmethod
     def from_pretrained(cls, path: str | os.PathLike, device: str | torch.device = "cpu") -> "CoTDiffusionPolicy":
-        """Rebuild from a `save_pretrained` directory (the tokenizer from its tokenizer/)."""
+        """Rebuild from a `save_pretrained` directory (the tokenizer from its tokenizer/, the
+        samplers' scheduler configs from its samplers.json)."""
         path = Path(path)
         for name in (CONFIG_NAME, WEIGHTS_NAME, TOKENIZER_DIR):
             if not (path / name).exists():
@@ -255,6 +307,7 @@ class CoTDiffusionPolicy(nn.Module):
         policy = cls(cfg.with_overrides(**{"prompt_encoder.tokenizer_path": str(path / TOKENIZER_DIR)}))
         policy.cfg = cfg  # as saved: the tokenizer path is where this copy was read from, not part of the model
         load_model(policy, str(path / WEIGHTS_NAME), device=str(device))
+        policy.load_scheduler_configs(path)
         return policy.to(device)
 
     def num_parameters(self) -> dict[str, int]:

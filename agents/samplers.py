@@ -1,88 +1,141 @@
-"""Samplers of the visual planner, apart from the model (as diffusers keeps model and scheduler).
+"""The samplers of the visual planner: a registry of diffusers schedulers and their settings.
 
-`sample` draws a subgoal image with classifier-free guidance (§E.1: omega = 2.0):
+A sampler is a `Sampler` subclass registered in `SAMPLERS` under its name; it says which
+diffusers scheduler steps the planner's sampling loop (`agents.sampling.sample`), with which
+settings, on the planner's training noise schedule (`num_train_timesteps`, `beta_schedule`,
+`prediction_type` of `PlannerConfig`). Both registered samplers clip the predicted x_0 to the
+image range [-1, 1], as suits pixel-space diffusion:
 
-    eps = eps_uncond + omega * (eps_cond - eps_uncond)
-
-by DDIM (the paper: 50 steps, eta = 0) or DPM-Solver++ (2nd order multistep; the reference's
-"future work" for faster sampling) with any step count. The denoising loop is written out below.
+- `ddim`: DDIM (the paper: 50 steps, eta = 0);
+- `dpm++`: DPM-Solver++, 2nd order multistep (the reference's "future work" for faster sampling).
 
 Measured on an undertrained epsilon model (a one-pair overfit), DPM-Solver++ does much worse
 than DDIM: it rebuilds the noise from the clipped x_0, where DDIM keeps the model's noise
 (DDIM with `use_clipped_model_output` is as bad). With v-prediction the two are alike.
+
+Adding a sampler: a `Sampler` subclass here (or in any module imported with this one) under
+`@SAMPLERS.register("name")`. `InferenceConfig.sampler` and the command lines' `--sampler`
+accept exactly the registered names.
+
+Checkpoints keep the full scheduler configs they sample with (`scheduler_configs`, written by
+`CoTDiffusionPolicy.save_pretrained` as samplers.json) and `make_scheduler` builds from such a
+saved config, so a later change of the settings here does not change how an old checkpoint
+samples. Checkpoints saved before that get `LEGACY_SETTINGS`, the settings of that time.
+
+Nothing heavy is imported here (configs and command lines read the registry); diffusers is
+imported when a scheduler is built.
 """
 
 from __future__ import annotations
 
-import torch
-from diffusers import DDIMScheduler, DPMSolverMultistepScheduler
+import json
+from typing import TYPE_CHECKING, Any, ClassVar, Mapping
 
-from agents.planner import PlannerConfig, VisualPlanner, images_to_model, model_to_images
+from agents.registry import Registry
 
-SAMPLERS = ("ddim", "dpm++")
-DEFAULT_STEPS = {"ddim": 50, "dpm++": 20}
+if TYPE_CHECKING:
+    from agents.config import PlannerConfig
 
-
-def make_scheduler(cfg: PlannerConfig, sampler: str):
-    """A fresh (stateful) inference scheduler on the planner's training noise schedule. Both clip
-    the predicted x_0 to the image range [-1, 1], as suits pixel-space diffusion."""
-    common = dict(num_train_timesteps=cfg.num_train_timesteps, beta_schedule=cfg.beta_schedule,
-                  prediction_type=cfg.prediction_type)
-    if sampler == "ddim":
-        # "trailing" starts at t = T-1, the noise level x_T is drawn at (Lin et al., WACV 2024, "Common
-        # diffusion noise schedules and sample steps are flawed"); it also measured better here.
-        return DDIMScheduler(**common, clip_sample=True, clip_sample_range=1.0, timestep_spacing="trailing")
-    if sampler == "dpm++":
-        # DPM-Solver has no plain clipping; thresholding at ratio 1.0 with max value 1.0 is exactly
-        # clamping x_0 to [-1, 1].
-        return DPMSolverMultistepScheduler(**common, algorithm_type="dpmsolver++", solver_order=2,
-                                           thresholding=True, dynamic_thresholding_ratio=1.0,
-                                           sample_max_value=1.0)
-    raise ValueError(f"sampler must be one of {SAMPLERS}, got {sampler!r}")
+SAMPLERS = Registry("sampler")
+#: The fields of a scheduler config that must equal the planner's (its training noise schedule).
+NOISE_SCHEDULE_FIELDS = ("num_train_timesteps", "beta_schedule", "prediction_type")
 
 
-@torch.no_grad()
-def sample(planner: VisualPlanner, x_cond: torch.Tensor, cond_tokens: torch.Tensor, cond_mask: torch.Tensor,
-           sampler: str = "ddim", steps: int | None = None, guidance_scale: float | None = None,
-           generator: torch.Generator | None = None, direction: int = VisualPlanner.FORWARD) -> torch.Tensor:
-    """Draw x_target ~ E_phi(x_cond, condition): uint8 (B, V, 3, H, W) from uint8 x_cond of the same
-    shape. `steps` defaults to `DEFAULT_STEPS[sampler]`, `guidance_scale` to the planner config's
-    (2.0). With guidance 1 only the conditional model runs. A residual-target planner samples the
-    change and returns x_cond plus it. Use the EMA copy of the planner at
-    test time. The result depends only on the inputs and `generator`'s state."""
-    cfg = planner.cfg
-    scheduler = make_scheduler(cfg, sampler)
-    steps = DEFAULT_STEPS[sampler] if steps is None else steps
-    scale = cfg.guidance_scale if guidance_scale is None else float(guidance_scale)
-    if not (isinstance(steps, int) and steps > 0):
-        raise ValueError(f"steps must be a positive int, got {steps!r}")
-    if scale < 1:
-        raise ValueError(f"guidance_scale must be >= 1, got {scale}")
-    scheduler.set_timesteps(steps)
+class Sampler:
+    """A registered sampler: the diffusers scheduler class (by name), its settings beyond the
+    planner's noise schedule, and the step count `agents.sampling.sample` uses when given none."""
 
-    device = next(planner.parameters()).device
-    xc = images_to_model(x_cond).to(device)
-    b = xc.shape[0]
-    directions = torch.full((b,), direction, dtype=torch.long, device=device)
-    hidden, mask = planner.encode_condition(cond_tokens.to(device), cond_mask.to(device))
-    if scale != 1.0:
-        # One UNet pass evaluates both branches: rows [:b] conditional, rows [b:] unconditional.
-        hidden_u, mask_u = planner.encode_condition(cond_tokens.to(device), cond_mask.to(device),
-                                                    drop=torch.ones(b, dtype=torch.bool, device=device))
-        hidden, mask = torch.cat([hidden, hidden_u]), torch.cat([mask, mask_u])
-        xc, directions = torch.cat([xc, xc]), torch.cat([directions, directions])
-
-    x = torch.randn((b, *xc.shape[1:]), generator=generator, device=device) * scheduler.init_noise_sigma
-    # eps is v or x_0 under those prediction types; guidance is linear, so it applies alike.
-    for t in scheduler.timesteps:
-        x_in = scheduler.scale_model_input(x, t)
-        if scale == 1.0:
-            eps = planner.predict(x_in, t, xc, hidden, mask, directions)
-        else:
-            eps_cond, eps_uncond = planner.predict(torch.cat([x_in, x_in]), t, xc, hidden, mask, directions).chunk(2)
-            eps = eps_uncond + scale * (eps_cond - eps_uncond)
-        x = scheduler.step(eps, t, x, generator=generator).prev_sample
-    return model_to_images(planner.from_target(x, xc[:b]), cfg.num_views)
+    scheduler_class: ClassVar[str]
+    default_steps: ClassVar[int]
+    settings: ClassVar[Mapping[str, Any]]
 
 
-__all__ = ["SAMPLERS", "DEFAULT_STEPS", "make_scheduler", "sample"]
+@SAMPLERS.register("ddim")
+class DDIM(Sampler):
+    scheduler_class = "DDIMScheduler"
+    default_steps = 50  # the paper's
+    # "trailing" starts at t = T-1, the noise level x_T is drawn at (Lin et al., WACV 2024, "Common
+    # diffusion noise schedules and sample steps are flawed"); it also measured better here.
+    settings = {"clip_sample": True, "clip_sample_range": 1.0, "timestep_spacing": "trailing"}
+
+
+@SAMPLERS.register("dpm++")
+class DPMSolverPlusPlus(Sampler):
+    scheduler_class = "DPMSolverMultistepScheduler"
+    default_steps = 20
+    # DPM-Solver has no plain clipping; thresholding at ratio 1.0 with max value 1.0 is exactly
+    # clamping x_0 to [-1, 1].
+    settings = {"algorithm_type": "dpmsolver++", "solver_order": 2, "thresholding": True,
+                "dynamic_thresholding_ratio": 1.0, "sample_max_value": 1.0}
+
+
+#: What `make_scheduler` built before checkpoints kept their scheduler configs: the settings a
+#: checkpoint without samplers.json was sampled with. Frozen: never follow later changes above.
+LEGACY_SETTINGS: dict[str, dict[str, Any]] = {
+    "ddim": {"_class_name": "DDIMScheduler", "clip_sample": True, "clip_sample_range": 1.0,
+             "timestep_spacing": "trailing"},
+    "dpm++": {"_class_name": "DPMSolverMultistepScheduler", "algorithm_type": "dpmsolver++", "solver_order": 2,
+              "thresholding": True, "dynamic_thresholding_ratio": 1.0, "sample_max_value": 1.0},
+}
+
+
+def get_sampler(name: str) -> type[Sampler]:
+    """The registered sampler `name`; an unknown name raises a ValueError listing the registered ones."""
+    return SAMPLERS.get(name)
+
+
+def noise_schedule(cfg: PlannerConfig) -> dict[str, Any]:
+    return {name: getattr(cfg, name) for name in NOISE_SCHEDULE_FIELDS}
+
+
+def scheduler_config(cfg: PlannerConfig, name: str) -> dict[str, Any]:
+    """The full diffusers config (every field, `_class_name` included) of sampler `name` on the
+    planner `cfg`'s noise schedule, as the settings here give it now: what a checkpoint saves."""
+    sampler = get_sampler(name)
+    scheduler = _scheduler_class(sampler.scheduler_class)(**noise_schedule(cfg), **sampler.settings)
+    return json.loads(scheduler.to_json_string())
+
+
+def scheduler_configs(cfg: PlannerConfig) -> dict[str, dict[str, Any]]:
+    """{sampler name: `scheduler_config`} of every registered sampler."""
+    return {name: scheduler_config(cfg, name) for name in SAMPLERS}
+
+
+def legacy_scheduler_configs(cfg: PlannerConfig) -> dict[str, dict[str, Any]]:
+    """{sampler name: config} that a checkpoint saved without scheduler configs was sampled with."""
+    return {name: {**settings, **noise_schedule(cfg)} for name, settings in LEGACY_SETTINGS.items()}
+
+
+def check_scheduler_config(config: Mapping[str, Any], cfg: PlannerConfig, where: str) -> None:
+    """Raise a ValueError (naming `where`) if a saved scheduler config is not one this module can
+    build, or its noise schedule is not the planner's."""
+    if not isinstance(config, Mapping) or "_class_name" not in config:
+        raise ValueError(f"{where}: a scheduler config must be a dict with a '_class_name', got {config!r}")
+    _scheduler_class(config["_class_name"])
+    wrong = {k: (config.get(k), v) for k, v in noise_schedule(cfg).items() if config.get(k) != v}
+    if wrong:
+        raise ValueError(f"{where}: the scheduler's noise schedule differs from the planner's (saved, planner): "
+                         f"{wrong}")
+
+
+def make_scheduler(cfg: PlannerConfig, name: str, config: Mapping[str, Any] | None = None):
+    """A fresh (stateful) scheduler of sampler `name`: from `config` (a saved `scheduler_config`)
+    when given, else from the settings here on the planner's noise schedule."""
+    get_sampler(name)
+    config = scheduler_config(cfg, name) if config is None else config
+    check_scheduler_config(config, cfg, f"sampler {name!r}")
+    return _scheduler_class(config["_class_name"]).from_config(dict(config))
+
+
+def _scheduler_class(class_name: str):
+    import diffusers  # here, not at the top: the registry loads without it
+
+    cls = getattr(diffusers, str(class_name), None)
+    if not (isinstance(cls, type) and issubclass(cls, diffusers.SchedulerMixin)):
+        raise ValueError(f"{class_name!r} is not a diffusers scheduler class")
+    return cls
+
+
+__all__ = ["SAMPLERS", "Sampler", "DDIM", "DPMSolverPlusPlus", "LEGACY_SETTINGS", "NOISE_SCHEDULE_FIELDS",
+           "get_sampler", "noise_schedule", "scheduler_config", "scheduler_configs", "legacy_scheduler_configs",
+           "check_scheduler_config", "make_scheduler"]

@@ -1,9 +1,13 @@
-"""The offline prompt tokenizer: a BPE tokenizer trained, in a fraction of a second, on the
-prompt words of the task packs, wrapped as a transformers `PreTrainedTokenizerFast`.
+"""The offline prompt tokenizer: a BPE tokenizer trained, in a fraction of a second, on prompt
+text, wrapped as a transformers `PreTrainedTokenizerFast`.
 
-No hub call: the vocabulary comes from `TASK_PROMPT_CORPUS` (the task packs' templates, copied
-here because `agents/` does not import `tasks/`; tests check that they agree) plus any lines
-given. Pieces are SentencePiece-like (a "▁" marks a word start, as in T5's tokenizer); the
+No hub call. `agents.train` builds it from the prompts of the training demonstrations (every
+distinct prompt text, its template's words and the words filled into it, plus the lines of
+`prompt_encoder.vocab_file` if set) and saves it with the run and in every checkpoint
+(tokenizer/): a task's words come with its demonstrations and never need editing `agents/`. A
+policy made without data (tests, a config made by hand) falls back to `FALLBACK_CORPUS`.
+
+Pieces are SentencePiece-like (a "▁" marks a word start, as in T5's tokenizer); the
 initial alphabet holds every printable ASCII character, so no ASCII text has unknown tokens,
 and every corpus word becomes a single token. Digits are split one by one, so any number
 (angles) tokenizes. Decoding restores the text exactly for single-spaced, stripped text.
@@ -21,9 +25,10 @@ from transformers import AutoTokenizer, PreTrainedTokenizerBase, PreTrainedToken
 
 PAD, EOS, UNK = "<pad>", "</s>", "<unk>"  # ids 0, 1, 2 as in T5
 
-#: The prompts of the task packs (templates; {placeholders} are dropped before training), the
-#: words substituted into them (quantifiers, angle digits) and the L3 demands.
-TASK_PROMPT_CORPUS: tuple[str, ...] = (
+#: The vocabulary of a policy made without training data: the task packs' templates as they were
+#: when the vocabulary came from here ({placeholders} are dropped before training), the words
+#: substituted into them (quantifiers, angle digits) and the L3 demands. Training does not use it.
+FALLBACK_CORPUS: tuple[str, ...] = (
     # RearrangeThenRestore-v1 (+ L3 rotate / stack)
     "Rearrange objects to this setup {scene} and then restore.",
     "Finally rotate {object} {angle} degrees.",
@@ -43,10 +48,10 @@ TASK_PROMPT_CORPUS: tuple[str, ...] = (
 _PLACEHOLDER = re.compile(r"\{[^{}]*\}")
 
 
-def corpus_lines(extra: Iterable[str] = (), vocab_file: str | os.PathLike | None = None) -> list[str]:
-    """The training text: `TASK_PROMPT_CORPUS`, then `extra`, then the lines of `vocab_file`,
-    with {placeholders} removed and blank lines dropped."""
-    lines = list(TASK_PROMPT_CORPUS) + list(extra)
+def corpus_lines(lines: Iterable[str] = FALLBACK_CORPUS, vocab_file: str | os.PathLike | None = None) -> list[str]:
+    """The tokenizer's training text: `lines` (e.g. the training data's prompt texts), then the
+    lines of `vocab_file`, with {placeholders} removed and blank lines dropped."""
+    lines = list(lines)
     if vocab_file is not None:
         with open(vocab_file) as fh:
             lines += fh.read().splitlines()

@@ -1,10 +1,16 @@
 """Train CoTDiffusion on keyframe demonstrations: the three stages of the reference's Algorithm 1.
 
+    python -m agents.train --low-level dp         # data/demos (gen_demos' output) -> runs/cotd-<time>
     python -m agents.train --data data/demos --out runs/tiny --preset cpu-tiny --stage all --steps 200
     python -m agents.train --data data/demos --out runs/small --preset cpu-small --stage align --steps 10000
     python -m agents.train --data data/demos --out runs/small --preset cpu-small --stage planner \\
         --steps 20000 --resume --set planner.guidance_scale=3.0        # continues the same run
     accelerate launch --num_processes 8 -m agents.train --data ... --preset paper --stage planner ...
+
+Defaults: `--data data/demos` (where `python -m cotd_maniskill.gen_demos` writes), `--out` a new
+run directory `runs/<method>-<YYYYmmdd-HHMMSS>` (`agents.runs`; `python -m eval.horizon_sweep`
+finds the latest), `--method cotd` (`agents.methods.METHODS`), `--preset cpu-tiny`; the
+defaults taken are printed in one line. `--resume` needs the run named with `--out`.
 
 Stages: `align` (encoder + semantic alignment module with its mask decoder and progress head),
 `planner` (the visual planner on the frozen alignment module; its EMA copy is updated every
@@ -26,7 +32,11 @@ The run directory:
                             + rng_state_<rank>.pt; written every --save-every steps and at the end
                             of each stage, atomically (a temporary directory renamed)
     RUN/policy/             the trained policy after the last stage (`CoTDiffusionPolicy.from_pretrained`)
-    RUN/data.json           the training data: paths, episode and sample counts, {task: {level: seeds}}
+    RUN/tokenizer/          the prompt tokenizer, built from the training data's prompts (`agents.tokenizer`)
+                            at the run's start (a resumed run keeps its checkpoint's); every checkpoint
+                            holds a copy
+    RUN/data.json           the method and the training data: paths, episode and sample counts,
+                            {task: {level: seeds}}
 
 `--resume` continues from RUN/checkpoint: weights, EMA, optimiser, scheduler, RNG and the data
 position are restored, so on CPU a resumed run gives the same losses, bit for bit, as one that
@@ -62,20 +72,26 @@ from typing import Any
 import numpy as np
 import torch
 from accelerate import Accelerator
-from accelerate.utils import DistributedDataParallelKwargs, set_seed
+from accelerate.utils import DistributedDataParallelKwargs, broadcast_object_list, set_seed
 from safetensors.torch import load_file, load_model
 from torch.utils.data import DataLoader, Sampler
 from tqdm.auto import tqdm
 
 from agents.config import PART_CONFIGS, CoTDiffusionConfig, PRESETS, config_diff, parse_overrides
+from agents.methods import METHODS, get_method
 from agents.planner import make_lr_scheduler, make_optimizer
-from agents.policy import STAGE_FIELDS, STAGE_PART, STAGES, WEIGHTS_NAME, CoTDiffusionPolicy
+from agents.policy import STAGE_FIELDS, STAGE_PART, STAGES, TOKENIZER_DIR, WEIGHTS_NAME, CoTDiffusionPolicy
+from agents.runs import DATA_MANIFEST, POLICY_DIR, RUNS_DIR, new_run_dir, run_method
+from agents.tokenizer import build_prompt_tokenizer, corpus_lines
 from cotd_maniskill.dataset import KeyframeDataset, collate
 from cotd_maniskill.demo_format import DemoFileError
 
 CHECKPOINT_DIR = "checkpoint"
-POLICY_DIR = "policy"
 STATE_NAME = "training_state.pt"
+#: Where `python -m cotd_maniskill.gen_demos` writes by default: the default --data.
+DEFAULT_DATA = Path("data/demos")
+DEFAULT_METHOD = "cotd"
+DEFAULT_PRESET = "cpu-tiny"
 #: Config fields that may differ between a checkpoint and the run that resumes it: where the
 #: tokenizer was read from, how the closed loop samples (the guidance scale included) and the
 #: planner's per-pixel loss weight (a fine-tune may lower it: it weighs the loss, it is not part
@@ -215,10 +231,45 @@ def requested_config(args, overrides: dict[str, Any], dataset: KeyframeDataset,
         raise TrainError(f"--set low_level.head={overrides['low_level.head']} conflicts with "
                          f"--low-level {args.low_level}")
     try:
-        cfg = CoTDiffusionConfig.from_preset(args.preset, **{**derived, **overrides})
+        cfg = get_method(args.method).config_class.from_preset(args.preset, **{**derived, **overrides})
         return cfg.for_data(dataset.files[0].obs_res, dataset.views, keep=overrides)
     except ValueError as err:
         raise TrainError(f"invalid config: {err}") from None
+
+
+def prompt_texts(dataset: KeyframeDataset) -> list[str]:
+    """The distinct prompt texts of the dataset's episodes (each template with its words filled
+    in, image placeholders kept as {name}), in index order: the prompt tokenizer's training text."""
+    first_frames = dataset.with_fields(frames=("x0",), segmentation=False, prompt=True)
+    texts, start = {}, 0
+    for _, _, k in dataset.episodes():
+        texts.setdefault(first_frames[start]["prompt_text"], None)
+        start += k
+    first_frames.close()
+    return list(texts)
+
+
+def with_run_tokenizer(accelerator: Accelerator, cfg: CoTDiffusionConfig, run: Path, dataset: KeyframeDataset,
+                       ckpt: Path | None) -> CoTDiffusionConfig:
+    """`cfg` reading the run's prompt tokenizer, RUN/tokenizer: on a new run built from the
+    training data's prompts (plus `prompt_encoder.vocab_file`), on a resumed one the checkpoint's.
+    A tokenizer the config already names (`tokenizer_path`, a pretrained T5's) is kept."""
+    pe = cfg.prompt_encoder
+    if pe.tokenizer_path is not None or pe.text_encoder_path is not None:
+        return cfg
+    path = run / TOKENIZER_DIR
+    if accelerator.is_main_process:
+        shutil.rmtree(path, ignore_errors=True)
+        if ckpt is not None:
+            shutil.copytree(ckpt / TOKENIZER_DIR, path)
+        else:
+            texts = prompt_texts(dataset)
+            tokenizer = build_prompt_tokenizer(corpus_lines(texts, pe.vocab_file), pe.max_vocab_size)
+            tokenizer.save_pretrained(path)
+            print(f"agents.train: prompt tokenizer of {len(tokenizer)} tokens from {len(texts)} distinct prompts "
+                  f"of {dataset.num_episodes} episodes: {path}", file=sys.stderr)
+    accelerator.wait_for_everyone()
+    return cfg.with_overrides(**{"prompt_encoder.tokenizer_path": str(path.resolve())})
 
 
 #: The stages each stage is trained on top of: the planner on the frozen alignment module; the
@@ -301,14 +352,23 @@ def load_training_state(path: Path) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------------------- training
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m agents.train", description=__doc__.split("\n\n")[0],
-                                epilog="examples:\n" + __doc__.split("\n\n")[1],
+    paragraphs = __doc__.split("\n\n")
+    p = argparse.ArgumentParser(prog="python -m agents.train", description=paragraphs[0],
+                                epilog="examples:\n" + paragraphs[1] + "\n\n" + paragraphs[2],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data", required=True, nargs="+", help="demonstration files or directories (gen_demos output)")
-    p.add_argument("--out", required=True, type=Path, help="run directory")
+    p.add_argument("--data", nargs="+", default=None,
+                   help=f"demonstration files or directories (default {DEFAULT_DATA}, where "
+                        f"python -m cotd_maniskill.gen_demos writes)")
+    p.add_argument("--out", type=Path, default=None,
+                   help=f"run directory (default: a new {RUNS_DIR}/<method>-<YYYYmmdd-HHMMSS>)")
+    p.add_argument("--method", default=None, choices=METHODS.names(),
+                   help=f"what to train (default {DEFAULT_METHOD}): " +
+                        "; ".join(f"{name} = {METHODS.get(name).summary}" for name in METHODS))
     p.add_argument("--low-level", default="gcbc", choices=("gcbc", "dp"), help="low-level head")
-    p.add_argument("--stage", default="all", choices=(*STAGES, "all"))
-    p.add_argument("--preset", default="cpu-tiny", choices=sorted(PRESETS))
+    p.add_argument("--stage", default="all",
+                   choices=(*dict.fromkeys(s for name in METHODS for s in METHODS.get(name).stages), "all"),
+                   help="the stage to train, or all of the method's in order (default all)")
+    p.add_argument("--preset", default=None, choices=sorted(PRESETS), help=f"config preset (default {DEFAULT_PRESET})")
     p.add_argument("--steps", type=int, default=None,
                    help="optimiser steps of each stage run (default: the preset's <part>.optim.total_steps)")
     p.add_argument("--batch-size", type=int, default=None, help="per-process batch (default: the preset's)")
@@ -332,6 +392,13 @@ def parse_args(argv=None) -> argparse.Namespace:
             p.error(f"--{name.replace('_', '-')} must be > 0, got {value}")
     if args.workers < 0:
         p.error(f"--workers must be >= 0, got {args.workers}")
+    if args.resume and args.out is None:
+        p.error("--resume needs --out RUN, the run to continue")
+    defaults = {"method": DEFAULT_METHOD, "preset": DEFAULT_PRESET, "data": [str(DEFAULT_DATA)]}
+    chosen = [name for name, value in defaults.items() if getattr(args, name) is None]
+    for name in chosen:
+        setattr(args, name, defaults[name])
+    args.defaults_chosen = chosen  # --out's default is named in main, once for all processes
     return args
 
 
@@ -356,7 +423,17 @@ def main(argv=None) -> dict[str, Any]:
     elif accelerator.device.type == "cpu":
         torch.set_num_threads(1)
     warn_if_bf16_is_emulated(accelerator)
-    stages = list(STAGES) if args.stage == "all" else [args.stage]
+    if args.out is None:  # the main process names the new run; the others take its name
+        args.out = Path(broadcast_object_list([str(new_run_dir(args.method))])[0])
+        args.defaults_chosen.append("out")
+    if args.defaults_chosen and accelerator.is_main_process:
+        print("agents.train: defaults: " + " ".join(
+            f"--{name} {' '.join(map(str, value)) if isinstance(value, list) else value}"
+            for name in args.defaults_chosen for value in [getattr(args, name)]), file=sys.stderr, flush=True)
+    method = get_method(args.method)
+    if args.stage != "all" and args.stage not in method.stages:
+        raise TrainError(f"--method {args.method} has no stage {args.stage!r}; its stages: {list(method.stages)}")
+    stages = list(method.stages) if args.stage == "all" else [args.stage]
     run: Path = args.out
     try:
         overrides = parse_overrides(args.set or [])
@@ -365,7 +442,9 @@ def main(argv=None) -> dict[str, Any]:
     try:
         dataset = KeyframeDataset(args.data, views=overrides.get("data.views"))
     except (DemoFileError, FileNotFoundError) as err:
-        raise TrainError(f"--data {' '.join(map(str, args.data))}: {err}") from None
+        hint = " (make demonstrations with python -m cotd_maniskill.gen_demos)" if "data" in args.defaults_chosen \
+            else ""
+        raise TrainError(f"--data {' '.join(map(str, args.data))}: {err}{hint}") from None
     cfg = requested_config(args, overrides, dataset, stages)
 
     # ---- resume: the checkpoint's stage progress, and its config checked against the request
@@ -379,9 +458,12 @@ def main(argv=None) -> dict[str, Any]:
                          f"or train into a new --out")
     done: dict[str, int] = {}  # stage -> steps of the stages completed
     if args.resume and ckpt.exists():
+        recorded = run_method(run)
+        if recorded != args.method:
+            raise TrainError(f"{run} was trained with --method {recorded}; resume it with the same method")
         state = load_training_state(ckpt)
         done = dict(state["stages_done"])
-        saved = CoTDiffusionConfig.load(ckpt / "config.json")
+        saved = method.config_class.load(ckpt / "config.json")
         # the stages not run now keep the optimiser they were trained with
         cfg = cfg.with_overrides(**{f"{STAGE_PART[s]}.optim": saved.get(f"{STAGE_PART[s]}.optim").to_dict()
                                     for s in STAGES if s not in stages})
@@ -404,15 +486,17 @@ def main(argv=None) -> dict[str, Any]:
                 raise TrainError(f"{run}: cannot train {stage} further ({progress.get(stage, 0)} steps) after "
                                  f"{', '.join(later)} was trained on it; train into a new --out")
 
+    cfg = with_run_tokenizer(accelerator, cfg, run, dataset, ckpt if state is not None else None)
     set_seed(args.seed)  # the initial weights: the same in every process and every run of this seed
-    policy = CoTDiffusionPolicy(cfg)
+    policy = method.policy_class(cfg)
     if state is not None:
         load_trained_weights(policy, ckpt / WEIGHTS_NAME, untrained_stages(state))
+        policy.load_scheduler_configs(ckpt)  # the run samples as its checkpoint does
     policy.to(accelerator.device)
     if accelerator.is_main_process:
         run.mkdir(parents=True, exist_ok=True)
         cfg.save(run / "config.json")
-        write_data_manifest(run, args.data, dataset)
+        write_data_manifest(run, args.data, dataset, args.method)
     log = MetricsLog(run, accelerator.is_main_process, progress if state is not None else None)
     summary: dict[str, Any] = {"run": str(run)}
     try:
@@ -429,13 +513,11 @@ def main(argv=None) -> dict[str, Any]:
     return summary
 
 
-DATA_MANIFEST = "data.json"
-
-
-def write_data_manifest(run: Path, paths, dataset: KeyframeDataset):
-    """RUN/data.json: the training data (paths, episodes, samples, {task: {level: seeds}}), so
-    that an evaluation can refuse the seeds the model was trained on. A resumed run on other data
-    adds to it: every seed ever trained on stays listed."""
+def write_data_manifest(run: Path, paths, dataset: KeyframeDataset, method: str):
+    """RUN/data.json: the method and the training data (paths, episodes, samples, {task: {level:
+    seeds}}), so that an evaluation can load the run through its method and refuse the seeds
+    the model was trained on. A resumed run on other data adds to it: every seed ever trained on
+    stays listed."""
     path = run / DATA_MANIFEST
     seeds = dataset.seeds()
     old = json.loads(path.read_text()) if path.exists() else {}
@@ -443,7 +525,8 @@ def write_data_manifest(run: Path, paths, dataset: KeyframeDataset):
         for level, got in levels.items():
             merged = set(seeds.setdefault(task, {}).get(level, [])) | set(got)
             seeds[task][level] = sorted(merged)
-    manifest = {"paths": sorted(set(old.get("paths", [])) | {str(Path(p).resolve()) for p in paths}),
+    manifest = {"method": method,
+                "paths": sorted(set(old.get("paths", [])) | {str(Path(p).resolve()) for p in paths}),
                 "episodes": dataset.num_episodes, "samples": len(dataset), "seeds": seeds}
     path.write_text(json.dumps(manifest, indent=1) + "\n")
 

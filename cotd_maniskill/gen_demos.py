@@ -1,6 +1,6 @@
 """Motion-planned oracle demonstrations of the task packs, to HDF5 + JSON (see `demo_format`).
 
-    python -m cotd_maniskill.gen_demos                                   # small default dataset
+    python -m cotd_maniskill.gen_demos                 # 4 episodes per task into data/demos/<task>
     python -m cotd_maniskill.gen_demos --task rearrange --level L1 --num-episodes 200 \\
         --out data/demos/rearrange --workers 2
     python -m cotd_maniskill.gen_demos --task all --num-episodes 1000 --shard 3 --num-shards 8
@@ -378,10 +378,15 @@ def parse_args(argv=None):
     p.add_argument("--no-images", action="store_true", help="store no images (states, actions, keyframe steps)")
     p.add_argument("--chunk-size", type=int, default=10, help="seeds per file (the unit of resumption)")
     args = p.parse_args(argv)
+    args.defaults_chosen = []  # printed by main, in one line
     if args.num_episodes is None:
         args.num_episodes = DEFAULT_EPISODES if args.task is None else 100
+        args.defaults_chosen.append(f"--num-episodes {args.num_episodes}")
     if args.task is None:
         args.task = "all"
+        args.defaults_chosen.append("--task all")
+    if args.out is None:
+        args.defaults_chosen.append(f"--out {DEFAULT_OUT} (a directory per task)")
     for name in ("num_episodes", "workers", "num_shards", "obs_res", "chunk_size"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
@@ -390,6 +395,8 @@ def parse_args(argv=None):
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
+    if args.defaults_chosen:
+        print("gen_demos: defaults: " + " ".join(args.defaults_chosen), flush=True)
 
     try:
         level = check_level(args.level)

@@ -1,11 +1,13 @@
 """What the evaluation commands (`eval.benchmark`, `eval.horizon_sweep`, `eval.media`) share:
 the policy arguments, the list of policies they name, and the statistics of success.
 
-Policies from the command line (`policy_specs`): every `--run` is a `cotd` policy; each other
-kind named with `--policy` is added once: `oracle-subgoal` (the upper bound: oracle keyframes as
-subgoals, acted on by the FIRST run's learned low-level head, or by the oracle's own primitive
-with `--low-level oracle`, which needs no run), `random` (the lower bound). Several runs form one
-group, "cotd (N runs)", whose success is the mean ± std over the runs (several training seeds).
+Policies from the command line (`policy_specs`), of the kinds registered in
+`eval.policies.POLICY_KINDS`: every `--run` is a `cotd` policy; each other kind named with
+`--policy` is added once (once per `--low-level` for a kind that takes one), in registration
+order: `oracle-subgoal` (the upper bound: oracle keyframes as subgoals, acted on by the FIRST
+run's learned low-level head, or by the oracle's own primitive with `--low-level oracle`, which
+needs no run), `random` (the lower bound). Several runs form one group, "cotd (N runs)", whose
+success is the mean ± std over the runs (several training seeds).
 
 Statistics (`success_stats`, `aggregate`), per (group, task, level, size):
 
@@ -31,7 +33,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from agents.config import SAMPLERS
+from agents.samplers import SAMPLERS
 from eval.policies import LOW_LEVELS, POLICY_KINDS, PolicyError, PolicySpec, image_spec, policy_dir
 from eval.runner import DEFAULT_EVAL_SEED, LEVELS, SeedOverlapError, check_seeds, check_setting
 
@@ -48,38 +50,49 @@ def parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
     return argparse.ArgumentParser(prog=prog, description=doc, formatter_class=HelpFormatter)
 
 
-def add_policy_args(p: argparse.ArgumentParser, default_kinds: Sequence[str]) -> None:
-    """--run, --policy, --low-level, --sampler, --sampling-steps, --camera-size."""
+def add_policy_args(p: argparse.ArgumentParser, default_kinds: Sequence[str], run_default: str | None = None) -> None:
+    """--run, --policy, --low-level, --sampler, --sampling-steps, --camera-size. `run_default`:
+    what the command takes without --run, for its help."""
     g = p.add_argument_group("policies")
     g.add_argument("--run", action="extend", nargs="+", default=[], metavar="RUN",
                    help="training run directories (RUN/policy holds the checkpoint); each is a cotd policy, "
                         "several runs of one config (training seeds) are aggregated as mean ± std over runs; "
-                        "repeat or list several")
-    g.add_argument("--policy", nargs="+", choices=POLICY_KINDS, default=list(default_kinds), metavar="KIND",
-                   help=f"policy kinds {list(POLICY_KINDS)} (default {' '.join(default_kinds)}): cotd = the runs "
-                        f"(always evaluated when given); oracle-subgoal = the upper bound (the first run's "
-                        f"low-level head on oracle subgoals); random = the lower bound")
+                        "repeat or list several" + (f"; default: {run_default}" if run_default else ""))
+    g.add_argument("--policy", nargs="+", choices=POLICY_KINDS.names(), default=list(default_kinds), metavar="KIND",
+                   help=f"policy kinds {list(POLICY_KINDS)} (default {' '.join(default_kinds)}): " +
+                        "; ".join(f"{name} = {POLICY_KINDS.get(name).summary}" for name in POLICY_KINDS))
     g.add_argument("--low-level", nargs="+", choices=LOW_LEVELS, default=["learned"], metavar="HEAD",
                    help="low-level of oracle-subgoal: learned (the first run's head) and/or oracle (the "
                         "oracle's own primitive: a check of the loop, needs no run); default learned")
-    g.add_argument("--sampler", default=None, choices=SAMPLERS, help="override the runs' subgoal sampler")
+    g.add_argument("--sampler", default=None, choices=SAMPLERS.names(), help="override the runs' subgoal sampler")
     g.add_argument("--sampling-steps", type=int, default=None, help="override the runs' sampling steps")
     g.add_argument("--camera-size", type=int, default=None,
                    help="render size of policies without a checkpoint (default: the first run's image size, "
                         "else 64); checkpointed policies render at their training size")
 
 
-def add_episode_args(p: argparse.ArgumentParser, episodes_default: int | None = 50) -> None:
+def add_episode_args(p: argparse.ArgumentParser, episodes_default: int | None = 50,
+                     defaults_help: dict[str, str] | None = None) -> None:
+    """--episodes, --seed, --workers, --out, --no-progress. `defaults_help` {"episodes" / "out":
+    what the command takes when the flag is not given}: the flag is then optional (default None)
+    and its help says so."""
+    defaults_help = defaults_help or {}
     g = p.add_argument_group("episodes")
-    g.add_argument("--episodes", type=int, default=episodes_default, required=episodes_default is None,
-                   help="evaluation episodes per setting: seeds FIRST .. FIRST+N-1"
-                        + ("" if episodes_default is None else f" (default {episodes_default})"))
+    if "episodes" in defaults_help:
+        g.add_argument("--episodes", type=int, default=None,
+                       help=f"evaluation episodes per setting: seeds FIRST .. FIRST+N-1 (default: "
+                            f"{defaults_help['episodes']})")
+    else:
+        g.add_argument("--episodes", type=int, default=episodes_default, required=episodes_default is None,
+                       help="evaluation episodes per setting: seeds FIRST .. FIRST+N-1"
+                            + ("" if episodes_default is None else f" (default {episodes_default})"))
     g.add_argument("--seed", type=int, default=DEFAULT_EVAL_SEED,
                    help=f"FIRST evaluation seed (default {DEFAULT_EVAL_SEED}; must be disjoint from the runs' "
                         f"training seeds)")
     g.add_argument("--workers", type=int, default=1, help="worker processes, one env and agent each (default 1)")
-    g.add_argument("--out", type=Path, required=True,
-                   help="output directory (DIR/episodes.jsonl: a rerun resumes where it stopped)")
+    g.add_argument("--out", type=Path, required="out" not in defaults_help, default=None,
+                   help="output directory (DIR/episodes.jsonl: a rerun resumes where it stopped)"
+                        + (f"; default: {defaults_help['out']}" if "out" in defaults_help else ""))
     g.add_argument("--no-progress", action="store_true", help="no tqdm progress bars")
 
 
@@ -101,9 +114,13 @@ def make_spec(**kwargs) -> PolicySpec:
     try:
         return PolicySpec(**kwargs)
     except PolicyError as err:
-        if kwargs.get("kind") == "oracle-subgoal" and not kwargs.get("run"):
-            raise PolicyError(f"{err}: --policy oracle-subgoal with --low-level learned uses the first --run's "
-                              f"low-level head; give a --run, or --low-level oracle (no run needed)") from None
+        name = kwargs.get("kind")
+        kind = POLICY_KINDS.get(name) if name in POLICY_KINDS else None
+        if kind is not None and not kind.evaluates_runs and not kwargs.get("run"):
+            runless = [low for low in LOW_LEVELS if kind.takes_low_level and not kind.needs_run(low)]
+            raise PolicyError(f"{err}: --policy {name} with --low-level {kwargs.get('low_level', 'learned')} uses "
+                              f"the first --run; give a --run" +
+                              "".join(f", or --low-level {low} (no run needed)" for low in runless)) from None
         raise
 
 
@@ -118,18 +135,19 @@ def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence
     if len(set(Path(r).name for r in runs)) != len(runs):
         raise PolicyError(f"runs must have distinct directory names (their labels): {runs}")
     out: list[Policy] = []
-    cotd = [make_spec(kind="cotd", run=r, sampler=sampler, sampling_steps=sampling_steps) for r in runs]
-    group = f"cotd ({len(cotd)} runs)" if len(cotd) > 1 else None
-    out += [Policy(s, group or s.label) for s in cotd]
-    if "oracle-subgoal" in kinds:
-        for low in dict.fromkeys(low_levels):
-            s = make_spec(kind="oracle-subgoal", run=runs[0] if runs and low == "learned" else None, low_level=low)
-            out.append(Policy(s, s.label))
-    if "random" in kinds:
-        s = make_spec(kind="random")
-        out.append(Policy(s, s.label))
+    for name in POLICY_KINDS:
+        kind = POLICY_KINDS.get(name)
+        if kind.evaluates_runs:
+            trained = [make_spec(kind=name, run=r, sampler=sampler, sampling_steps=sampling_steps) for r in runs]
+            group = f"{name} ({len(trained)} runs)" if len(trained) > 1 else None
+            out += [Policy(s, group or s.label) for s in trained]
+        elif name in kinds:
+            for low in dict.fromkeys(low_levels if kind.takes_low_level else ("learned",)):
+                s = make_spec(kind=name, run=runs[0] if runs and kind.needs_run(low) else None, low_level=low)
+                out.append(Policy(s, s.label))
     if not out:
-        raise PolicyError("no policy to evaluate: give --run RUN (cotd) and/or --policy oracle-subgoal / random")
+        others = " / ".join(n for n in POLICY_KINDS if not POLICY_KINDS.get(n).evaluates_runs)
+        raise PolicyError(f"no policy to evaluate: give --run RUN (cotd) and/or --policy {others}")
     return out
 
 

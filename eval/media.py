@@ -37,7 +37,7 @@ from PIL import Image, ImageDraw, ImageFont
 from cotd_maniskill.inspect import describe_action
 from eval import cli_common as cc
 from eval.interface import end_effector_of, observe, prompt_sample
-from eval.policies import PolicySpec, image_spec, make_agent, training_seeds
+from eval.policies import LOW_LEVELS, POLICY_KINDS, PolicySpec, image_spec, make_agent, training_seeds
 from eval.runner import DEFAULT_EVAL_SEED, EvalSetting, check_setting, run_episode
 
 GREEN, RED, BLACK, WHITE = (20, 130, 40), (190, 30, 30), (0, 0, 0), (255, 255, 255)
@@ -245,13 +245,12 @@ def write_media(ep: dict[str, Any], out_dir: str | Path, name: str | None = None
 # ---------------------------------------------------------------------------------- main
 def build_parser():
     p = cc.parser("python -m eval.media", __doc__)
-    p.add_argument("--policy", required=True, choices=("cotd", "oracle-subgoal", "random"),
-                   help="cotd (needs --run), oracle-subgoal (--run for its learned low-level head, or "
-                        "--low-level oracle), random")
+    p.add_argument("--policy", required=True, choices=POLICY_KINDS.names(),
+                   help="; ".join(f"{name} = {POLICY_KINDS.get(name).summary}" for name in POLICY_KINDS))
     p.add_argument("--run", default=None, help="training run directory (RUN/policy holds the checkpoint)")
-    p.add_argument("--low-level", default="learned", choices=("learned", "oracle"),
+    p.add_argument("--low-level", default="learned", choices=LOW_LEVELS,
                    help="oracle-subgoal's low level (default learned: the run's head)")
-    p.add_argument("--sampler", default=None, choices=cc.SAMPLERS, help="override the run's subgoal sampler")
+    p.add_argument("--sampler", default=None, choices=cc.SAMPLERS.names(), help="override the run's subgoal sampler")
     p.add_argument("--sampling-steps", type=int, default=None, help="override the run's sampling steps")
     p.add_argument("--task", required=True, help="task id or alias (rearrange, reasoning, constraints)")
     p.add_argument("--level", required=True, help="train, L1, L2 or L3")
@@ -267,14 +266,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Record one episode and write its media; returns {"record", "paths", "frames"}."""
     args = build_parser().parse_args(argv)
     check_setting(args.task, args.level, args.size)
-    run = args.run if (args.policy == "cotd" or (args.policy == "oracle-subgoal" and args.low_level == "learned")) \
-        else None
+    kind = POLICY_KINDS.get(args.policy)
+    run = args.run if kind.needs_run(args.low_level) else None
     if args.run and run is None:
         print(f"note: --run is not used by --policy {args.policy}" +
-              (" --low-level oracle" if args.policy == "oracle-subgoal" else ""), file=sys.stderr)
+              (f" --low-level {args.low_level}" if kind.takes_low_level else ""), file=sys.stderr)
     spec = cc.make_spec(kind=args.policy, run=run, low_level=args.low_level,
-                    sampler=args.sampler if args.policy == "cotd" else None,
-                    sampling_steps=args.sampling_steps if args.policy == "cotd" else None)
+                        sampler=args.sampler if kind.evaluates_runs else None,
+                        sampling_steps=args.sampling_steps if kind.evaluates_runs else None)
     ep = record_episode(spec, args.task, args.level, args.size, args.seed, camera_size=args.camera_size)
     paths = write_media(ep, args.out)
     rec = ep["record"]

@@ -9,11 +9,14 @@
 reads only what a real robot would have (the rendered views, the prompt) except the oracle
 parts, which read the privileged task state by design.
 
-Kinds (`PolicySpec.kind`):
+Kinds (`PolicySpec.kind`), registered in `POLICY_KINDS` (a `PolicyKind` subclass each: whether
+it needs a training run, its label, how its agent is built; the command lines' `--policy`
+choices are the registered names):
 
-- `cotd`: a trained CoTDiffusion run (`RUN` or `RUN/policy`): the planner draws the next subgoal
-  from the current observation, the low-level head acts towards it, the progress head stops the
-  chain (`agents.policy.CoTDiffusionPolicy.act`).
+- `cotd`: a trained run (`RUN` or `RUN/policy`), loaded through the method it was trained with
+  (RUN/data.json, `agents.methods`); for CoTDiffusion the planner draws the next subgoal from the
+  current observation, the low-level head acts towards it, the progress head stops the chain
+  (`agents.policy.CoTDiffusionPolicy.act`).
 - `oracle-subgoal`: the upper bound of a low-level head. The subgoal is the oracle's next
   keyframe: the task's oracle primitive executed in a twin env set to the same state, rendered
   there (the evaluated env is not touched). With `low_level="learned"` the run's low-level head
@@ -21,6 +24,8 @@ Kinds (`PolicySpec.kind`):
   primitive is executed (a check of the loop itself: it must solve what the oracle solves).
 - `random`: a uniformly random primitive in the workspace (positions and yaws), never done:
   the lower bound.
+
+Adding a kind: a `PolicyKind` subclass under `@POLICY_KINDS.register("name")` (and its `Agent`).
 """
 
 from __future__ import annotations
@@ -29,14 +34,16 @@ import abc
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
 
+from agents.registry import Registry
+from agents.runs import POLICY_DIR, run_manifest, run_method
 from eval.interface import observe, prompt_sample, to_primitive
 
-POLICY_KINDS = ("cotd", "oracle-subgoal", "random")
+POLICY_KINDS = Registry("policy kind")
 LOW_LEVELS = ("learned", "oracle")
 
 
@@ -66,21 +73,18 @@ class PolicySpec:
             raise PolicyError(f"unknown policy kind {self.kind!r}; valid: {list(POLICY_KINDS)}")
         if self.low_level not in LOW_LEVELS:
             raise PolicyError(f"unknown low_level {self.low_level!r}; valid: {list(LOW_LEVELS)}")
-        needs_run = self.kind == "cotd" or (self.kind == "oracle-subgoal" and self.low_level == "learned")
-        if needs_run and not self.run:
+        if self.kind_class.needs_run(self.low_level) and not self.run:
             raise PolicyError(f"policy {self.kind!r} (low_level {self.low_level!r}) needs a run directory")
         if self.run:
             policy_dir(self.run)  # fails early, in the parent process, with the reason
 
     @property
+    def kind_class(self) -> type["PolicyKind"]:
+        return POLICY_KINDS.get(self.kind)
+
+    @property
     def label(self) -> str:
-        if self.name:
-            return self.name
-        if self.kind == "random":
-            return "random"
-        if self.kind == "oracle-subgoal":
-            return "oracle-subgoal+oracle" if self.low_level == "oracle" else f"oracle-subgoal+{Path(self.run).name}"
-        return f"cotd:{Path(self.run).name}"
+        return self.name or self.kind_class.label(self)
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "label": self.label}
@@ -89,7 +93,7 @@ class PolicySpec:
 def policy_dir(run: str | Path) -> Path:
     """RUN/policy (or RUN itself when it is a policy directory); a clear error otherwise."""
     run = Path(run)
-    for candidate in (run / "policy", run):
+    for candidate in (run / POLICY_DIR, run):
         if (candidate / "config.json").is_file() and (candidate / "model.safetensors").is_file():
             return candidate
     if not run.exists():
@@ -100,17 +104,16 @@ def policy_dir(run: str | Path) -> Path:
 
 def training_seeds(run: str | Path) -> dict[str, dict[str, list[int]]] | None:
     """{task: {level: seeds}} a run was trained on (RUN/data.json), or None if it has no record."""
-    run = Path(run)
-    for candidate in (run / "data.json", run.parent / "data.json"):
-        if candidate.is_file():
-            return json.loads(candidate.read_text())["seeds"]
-    return None
+    manifest = run_manifest(run)
+    return None if manifest is None else manifest["seeds"]
 
 
-def load_cotd_policy(spec: PolicySpec):
-    from agents.policy import CoTDiffusionPolicy
+def load_run_policy(spec: PolicySpec):
+    """The trained policy of `spec.run`, loaded by the method it was trained with, with the
+    spec's inference overrides, in eval mode."""
+    from agents.methods import get_method  # torch, diffusers, transformers: only when a run is loaded
 
-    policy = CoTDiffusionPolicy.from_pretrained(policy_dir(spec.run), device=spec.device)
+    policy = get_method(run_method(spec.run)).load(policy_dir(spec.run), device=spec.device)
     overrides = {}
     if spec.sampler is not None:
         overrides["inference.sampler"] = spec.sampler
@@ -127,12 +130,7 @@ def load_cotd_policy(spec: PolicySpec):
 def make_agent(spec: PolicySpec, make_env) -> "Agent":
     """Build the agent of `spec`. `make_env()` builds a fresh task env like the evaluated one
     (the oracle-subgoal agent's twin)."""
-    if spec.kind == "random":
-        return RandomAgent()
-    policy = load_cotd_policy(spec) if spec.run else None
-    if spec.kind == "cotd":
-        return CoTDiffusionAgent(policy)
-    return OracleSubgoalAgent(make_env(), policy if spec.low_level == "learned" else None)
+    return spec.kind_class.make_agent(spec, make_env)
 
 
 def image_spec(spec: PolicySpec) -> tuple[int | None, tuple[str, ...]]:
@@ -240,5 +238,86 @@ class OracleSubgoalAgent(Agent):
         return to_primitive(action[0].float().cpu().numpy())
 
 
-__all__ = ["POLICY_KINDS", "LOW_LEVELS", "PolicyError", "PolicySpec", "policy_dir", "training_seeds",
-           "make_agent", "image_spec", "Agent", "RandomAgent", "CoTDiffusionAgent", "OracleSubgoalAgent"]
+# ---------------------------------------------------------------------------------- the kinds
+class PolicyKind(abc.ABC):
+    """A kind of policy the runner evaluates (see the module docstring), registered by name in
+    `POLICY_KINDS`. `summary` is its --help line; `line_style` and `legend_note` draw it in plots."""
+
+    summary: ClassVar[str]
+    #: True: the kind is the trained runs themselves, one policy per --run, the sampler overrides
+    #: apply; False: a reference policy, added once when --policy names it.
+    evaluates_runs: ClassVar[bool] = False
+    #: Whether `PolicySpec.low_level` chooses something for this kind (else it stays "learned").
+    takes_low_level: ClassVar[bool] = False
+    line_style: ClassVar[str] = "-"
+    legend_note: ClassVar[str] = ""
+
+    @classmethod
+    def needs_run(cls, low_level: str) -> bool:
+        """Whether a spec of this kind with this `low_level` needs a training run."""
+        return cls.evaluates_runs
+
+    @classmethod
+    @abc.abstractmethod
+    def label(cls, spec: PolicySpec) -> str:
+        """The spec's name in records, tables and plots (when it has no `name`)."""
+
+    @classmethod
+    @abc.abstractmethod
+    def make_agent(cls, spec: PolicySpec, make_env) -> Agent:
+        """The spec's agent; `make_env()` builds a fresh env like the evaluated one."""
+
+
+@POLICY_KINDS.register("cotd")
+class TrainedRunKind(PolicyKind):
+    summary = "the --run runs (always evaluated when given), each loaded through its training method"
+    evaluates_runs = True
+
+    @classmethod
+    def label(cls, spec: PolicySpec) -> str:
+        return f"{spec.kind}:{Path(spec.run).name}"
+
+    @classmethod
+    def make_agent(cls, spec: PolicySpec, make_env) -> Agent:
+        return CoTDiffusionAgent(load_run_policy(spec))
+
+
+@POLICY_KINDS.register("oracle-subgoal")
+class OracleSubgoalKind(PolicyKind):
+    summary = ("the upper bound: oracle keyframes as subgoals, acted on by the first run's low-level head "
+               "(or, with --low-level oracle, by the oracle's own primitive: no run needed)")
+    takes_low_level = True
+    line_style = "--"
+    legend_note = "upper bound"
+
+    @classmethod
+    def needs_run(cls, low_level: str) -> bool:
+        return low_level == "learned"
+
+    @classmethod
+    def label(cls, spec: PolicySpec) -> str:
+        return f"{spec.kind}+oracle" if spec.low_level == "oracle" else f"{spec.kind}+{Path(spec.run).name}"
+
+    @classmethod
+    def make_agent(cls, spec: PolicySpec, make_env) -> Agent:
+        learned = load_run_policy(spec) if spec.low_level == "learned" else None
+        return OracleSubgoalAgent(make_env(), learned)
+
+
+@POLICY_KINDS.register("random")
+class RandomKind(PolicyKind):
+    summary = "the lower bound: uniformly random primitives, never done"
+    line_style = ":"
+
+    @classmethod
+    def label(cls, spec: PolicySpec) -> str:
+        return spec.kind
+
+    @classmethod
+    def make_agent(cls, spec: PolicySpec, make_env) -> Agent:
+        return RandomAgent()
+
+
+__all__ = ["POLICY_KINDS", "LOW_LEVELS", "PolicyError", "PolicySpec", "PolicyKind", "policy_dir", "training_seeds",
+           "load_run_policy", "make_agent", "image_spec", "Agent", "RandomAgent", "CoTDiffusionAgent",
+           "OracleSubgoalAgent"]

@@ -86,7 +86,7 @@ import torch
 
 from agents.planner import images_to_model
 from agents.policy import CoTDiffusionPolicy
-from agents.samplers import SAMPLERS, sample
+from agents.samplers import SAMPLERS
 from cotd_maniskill.dataset import KeyframeDataset, residual_mask
 from cotd_maniskill.demo_format import DemoFileError
 from cotd_maniskill.inspect import scan
@@ -172,8 +172,8 @@ def prompt_words(s: dict[str, Any]) -> str:
 
 # ---------------------------------------------------------------------------------- subgoals
 def acting_planner(policy: CoTDiffusionPolicy):
-    """The planner `act` samples with: the EMA copy when `inference.use_ema`."""
-    return policy.planner_ema.module if policy.cfg.inference.use_ema else policy.planner
+    """The planner `act` samples with (`CoTDiffusionPolicy.acting_planner`)."""
+    return policy.acting_planner
 
 
 def sample_condition(policy: CoTDiffusionPolicy, s: dict[str, Any]):
@@ -187,13 +187,11 @@ def sample_condition(policy: CoTDiffusionPolicy, s: dict[str, Any]):
 @torch.no_grad()
 def next_subgoal(policy: CoTDiffusionPolicy, s: dict[str, Any], sampler: str, steps: int, seed: int) -> torch.Tensor:
     """The subgoal the policy generates from x_{i-1} of sample `s` (uint8 (V, 3, H, W), on the
-    policy's device), the noise generator seeded with `seed`."""
-    cfg = policy.cfg
+    policy's device), the noise generator seeded with `seed`, as `act` samples it (the checkpoint's
+    scheduler config of `sampler`)."""
     o, cond, cond_mask = sample_condition(policy, s)
     generator = torch.Generator(device=policy.device).manual_seed(int(seed))
-    out = sample(acting_planner(policy), o["rgb"], cond, cond_mask, sampler=sampler, steps=steps,
-                 guidance_scale=cfg.planner.guidance_scale, generator=generator)
-    return out[0]
+    return policy.subgoal(o["rgb"], cond, cond_mask, generator=generator, sampler=sampler, steps=steps)[0]
 
 
 @torch.no_grad()

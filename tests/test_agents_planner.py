@@ -19,7 +19,8 @@ from agents.normalizer import ActionNormalizer
 from agents.planner import (PRESETS, OptimConfig, PlannerConfig, VisualPlanner, forward_backward_batch,
                             images_to_model, make_lr_scheduler, make_optimizer, model_to_images,
                             planner_condition)
-from agents.samplers import DEFAULT_STEPS, make_scheduler, sample
+from agents.samplers import SAMPLERS, make_scheduler
+from agents.sampling import sample
 
 L_TOKENS = 5
 
@@ -124,7 +125,7 @@ def test_optimizer_decays_only_matrices_and_warms_up():
 
 
 def test_agents_sources_never_import_tasks():
-    for name in ("planner", "samplers", "low_level", "normalizer", "ema"):
+    for name in ("planner", "samplers", "sampling", "low_level", "normalizer", "ema"):
         source = (Path(__file__).parents[1] / "agents" / f"{name}.py").read_text()
         assert not re.search(r"^\s*(from|import)\s+tasks\b", source, re.M), name
 
@@ -183,7 +184,7 @@ def test_forward_and_backward_directions_are_told_apart():
 
 @pytest.mark.parametrize("target_kind", ["image", "residual"])
 @pytest.mark.parametrize("prediction_type", ["epsilon", "v_prediction", "sample"])
-@pytest.mark.parametrize("sampler", ["ddim", "dpm++"])
+@pytest.mark.parametrize("sampler", SAMPLERS.names())
 def test_samplers_recover_the_target_from_an_exact_model(sampler, prediction_type, target_kind):
     """With the exact model of a one-image data set, the loop (timesteps, scaling, step) lands on it;
     a residual-target planner lands on x_cond + the change."""
@@ -206,7 +207,7 @@ def test_samplers_recover_the_target_from_an_exact_model(sampler, prediction_typ
     assert (out.int() - target.int()).abs().max() <= 1
 
 
-@pytest.mark.parametrize("sampler", ["ddim", "dpm++"])
+@pytest.mark.parametrize("sampler", SAMPLERS.names())
 def test_samplers_return_uint8_images_deterministically(sampler):
     cfg = PlannerConfig.from_preset("cpu-tiny")
     planner = VisualPlanner(cfg).eval()
@@ -220,7 +221,7 @@ def test_samplers_return_uint8_images_deterministically(sampler):
     out = draw(0)
     assert out.dtype == torch.uint8 and out.shape == x_cond.shape
     assert torch.equal(out, draw(0)) and not torch.equal(out, draw(1))
-    assert DEFAULT_STEPS["ddim"] == 50  # the paper's sampler
+    assert SAMPLERS.get("ddim").default_steps == 50  # the paper's sampler
 
 
 def test_guidance_scale_one_is_the_conditional_model():

@@ -197,7 +197,8 @@ def test_save_then_load_gives_identical_outputs(dataset, batch, tmp_path):
         policy.update_ema()
         policy.alignment.progress_head.net[-1].bias[0] = -50.0
     path = policy.save_pretrained(tmp_path / "policy")
-    assert {p.name for p in path.iterdir()} == {"config.json", "model.safetensors", "tokenizer", "normalizer.json"}
+    assert {p.name for p in path.iterdir()} == {"config.json", "model.safetensors", "tokenizer", "samplers.json",
+                                                "normalizer.json"}
     assert json.loads((path / "config.json").read_text()) == json.loads(json.dumps(policy.cfg.to_dict()))
     weights = load_file(str(path / "model.safetensors"))
     assert torch.equal(weights["low_level.normalizer.scale"], policy.low_level.normalizer.scale)

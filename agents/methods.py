@@ -1,0 +1,53 @@
+"""The methods `agents.train` trains and evaluation loads: a registry of name -> `Method`.
+
+    python -m agents.train --method cotd ...     # --method's choices: METHODS.names()
+    get_method(run_method(run)).load(policy_dir, device)
+
+A `Method` names its policy class (an nn.Module with `save_pretrained` / `from_pretrained`), its
+config class (the `ConfigBase` saved beside the weights, made from a preset) and its training
+stages in order. A run records its method in RUN/data.json ("method", `agents.runs`); a run
+without one (older runs) is cotd.
+
+Adding a method: its policy and config modules, and one `METHODS.register(name)(Method(...))`
+line below.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from agents.config import CoTDiffusionConfig, ConfigBase
+from agents.policy import STAGES, CoTDiffusionPolicy
+from agents.registry import Registry
+
+METHODS = Registry("method")
+
+
+@dataclass(frozen=True)
+class Method:
+    """A trainable policy: `policy_class(config)` builds it, `config_class.from_preset(preset,
+    **overrides)` makes its config, `stages` are what `--stage` may name (in training order)."""
+
+    summary: str
+    policy_class: type[torch.nn.Module]
+    config_class: type[ConfigBase]
+    stages: tuple[str, ...]
+
+    def load(self, path: str | Path, device: str | torch.device = "cpu") -> torch.nn.Module:
+        """The policy saved in `path` (a `save_pretrained` directory)."""
+        return self.policy_class.from_pretrained(path, device=device)
+
+
+METHODS.register("cotd")(Method("CoTDiffusion: alignment, visual planner, low-level head", CoTDiffusionPolicy,
+                                CoTDiffusionConfig, STAGES))
+
+
+def get_method(name: str) -> Method:
+    """The registered method `name`; an unknown name raises a ValueError listing the registered ones."""
+    return METHODS.get(name)
+
+
+__all__ = ["METHODS", "Method", "get_method"]
