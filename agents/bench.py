@@ -12,6 +12,15 @@ samples/s are over steps 2..N; the data wait is given over all steps and over st
 With several --mixed-precision settings the stages run once per setting, one after the other
 in one process, and a last table gives each stage's s/step relative to the first setting.
 
+    python -m agents.bench low-level --run runs/reasoning --data data/reasoning-L1
+
+`low-level`: the run's low-level head on held-out demonstrations (each sample's observation
+x_(i-1) and keyframe x_i): how far its pick / push-start and place / push-end land from the
+demonstrated ones (median cm, share within 1 and 2 cm) and how far its object turn is from the
+demonstrated one (median degrees; pick-and-place only), per task (`agents.low_level_metrics`).
+Closed-loop success and the share of primitives executed are `python -m eval.benchmark
+--policy oracle-subgoal`'s.
+
 Sampler latency and the quality of the generated subgoals are measured by
 `python -m eval.subgoal_quality`.
 """
@@ -26,6 +35,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from agents.config import head_names
 from agents.policy import STAGE_PART, STAGES
 
 DATA_WAIT_TARGET = 0.05
@@ -91,9 +101,46 @@ def print_train_table(rows: list[dict[str, Any]], preset: str, workers: int, thr
           "DataLoader's next batch / step time (data wait + compute), over all steps and over steps 2..N.")
 
 
+# ---------------------------------------------------------------------------------- low level
+def trained_policy_dir(run: Path) -> Path:
+    """RUN/policy, or RUN when it is a policy directory itself."""
+    return run / "policy" if (run / "policy" / "config.json").is_file() else run
+
+
+def bench_low_level(run: Path, data: list[str], samples: int | None, threads: int) -> dict[str, dict[str, float]]:
+    """{task: summary} of the run's low-level head on the held-out demonstrations `data`."""
+    import torch
+
+    from agents.low_level_metrics import primitive_errors, summarize
+    from agents.policy import CoTDiffusionPolicy
+    from cotd_maniskill.dataset import KeyframeDataset
+
+    torch.set_num_threads(threads)
+    policy = CoTDiffusionPolicy.from_pretrained(trained_policy_dir(run)).eval()
+    out = {}
+    for path in data:
+        dataset = KeyframeDataset(path)
+        task = ",".join(sorted(dataset.seeds()))
+        out[task] = summarize(primitive_errors(policy.low_level, dataset, max_samples=samples))
+    return out
+
+
+def print_low_level_table(run: Path, cfg_low_level: dict[str, Any], results: dict[str, dict[str, float]]) -> None:
+    print(f"low-level head of {run}: {cfg_low_level['head']} on {cfg_low_level['encoder']}, held-out samples")
+    print(f"{'task':28s} {'samples':>7s} {'pick cm':>7s} {'place cm':>8s} {'pick<=1':>7s} {'place<=1':>8s} "
+          f"{'pick<=2':>7s} {'place<=2':>8s} {'both<=2':>7s} {'turn deg':>8s}")
+    for task, r in results.items():
+        print(f"{task:28s} {r['samples']:7d} {r['pick_median_cm']:7.2f} {r['place_median_cm']:8.2f} "
+              f"{100 * r['pick_within_1cm']:6.0f}% {100 * r['place_within_1cm']:7.0f}% {100 * r['pick_within_2cm']:6.0f}% "
+              f"{100 * r['place_within_2cm']:7.0f}% {100 * r['both_within_2cm']:6.0f}% {r['turn_median_deg']:8.1f}")
+    print("cm: median distance to the demonstrated pick / place (push start / end); <=1, <=2: share of samples "
+          "within 1 / 2 cm; turn: median |(yaw1 - yaw0) - demonstrated|, pick-and-place only.")
+
+
 # ---------------------------------------------------------------------------------- CLI
-def main(argv=None) -> dict[str, list[dict[str, Any]]]:
-    """The rows of each --mixed-precision setting: {setting: [one row per stage]}."""
+def main(argv=None) -> dict[str, Any]:
+    """`train`: the rows of each --mixed-precision setting, {setting: [one row per stage]};
+    `low-level`: {task: summary}."""
     parser = argparse.ArgumentParser(prog="python -m agents.bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="what", required=True)
@@ -104,12 +151,22 @@ def main(argv=None) -> dict[str, list[dict[str, Any]]]:
     t.add_argument("--workers", type=int, default=2, help="DataLoader worker processes")
     t.add_argument("--threads", type=int, default=None, help="torch threads (the trainer's default: 1 on CPU)")
     t.add_argument("--batch-size", type=int, default=None, help="per-process batch (default: the preset's)")
-    t.add_argument("--low-level", default="gcbc", choices=("gcbc", "dp"))
+    t.add_argument("--low-level", default="gcbc", choices=head_names(), help="low-level head (agents.heads)")
     t.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides (agents.train --set)")
     t.add_argument("--out", type=Path, default=None, help="keep the run here (default: a temporary directory)")
     t.add_argument("--mixed-precision", nargs="+", default=["no"], choices=("no", "bf16", "fp16"),
                    help="autocast setting(s) of the trainer; several are run one after the other and compared")
+    ll = sub.add_parser("low-level", help="held-out per-primitive errors of a run's low-level head")
+    ll.add_argument("--run", required=True, type=Path, help="a training run (RUN or RUN/policy)")
+    ll.add_argument("--data", required=True, nargs="+", help="held-out demonstrations, one directory per task")
+    ll.add_argument("--samples", type=int, default=None, help="at most this many samples per task (default: all)")
+    ll.add_argument("--threads", type=int, default=1, help="torch threads")
     args = parser.parse_args(argv)
+    if args.what == "low-level":
+        results = bench_low_level(args.run, args.data, args.samples, args.threads)
+        cfg = json.loads((trained_policy_dir(args.run) / "config.json").read_text())
+        print_low_level_table(args.run, cfg["low_level"], results)
+        return results
     for name in ("steps", "threads", "batch_size"):
         value = getattr(args, name, None)
         if value is not None and value <= 0:

@@ -496,30 +496,59 @@ class PlannerConfig(ConfigBase):
         return sorted({self.image_size // 2 ** k for k in levels}, reverse=True)
 
 
-HEADS = ("gcbc", "dp")
-LOW_LEVEL_ENCODERS = ("cross-attention", "conv-keypoints")
+LOW_LEVEL_ENCODERS = ("top-view-maps", "cross-attention", "conv-keypoints")
 NORMALIZER_MODES = ("minmax", "meanstd")
+DP_PREDICTION_TYPES = ("epsilon", "sample")
+#: The tabletop workspace (x_min, x_max, y_min, y_max), metres: `cotd_maniskill.workspace.WORKSPACE`
+#: (not imported: configs load without the world's code); a test checks the two agree.
+DEFAULT_WORKSPACE = (-0.30, 0.10, -0.30, 0.30)
+
+
+def head_names() -> tuple[str, ...]:
+    """The registered low-level heads (`agents.heads.HEADS`)."""
+    from agents.heads import HEADS  # the heads import this module
+
+    return HEADS.names()
 
 
 @dataclass
 class LowLevelConfig(ConfigBase):
     """The low-level model (`agents.low_level`); the defaults are the `paper` preset (§E.3:
     width 768 as the ViT, 4 ViT layers, 3 cross-attention blocks x 8 heads, a 5-layer MLP).
-    `heads` serves both the encoder and the fusion blocks (the paper's ViT has 24); `mlp_layers`
-    counts the Linear layers of the gcbc head; `dp_*` configure the diffusion-policy head
-    (diffusion_policy's 100 DDPM steps for training, 10 DDIM steps for sampling).
 
-    `encoder` is how the two images become the head's feature: "cross-attention" (§E.2: a ViT
-    on each image, observation tokens querying subgoal tokens; `patch_size`, `encoder_layers`,
-    `fusion_blocks`) or "conv-keypoints" (early fusion for small data: per view, the observation,
-    the subgoal and their difference stacked as channels through a CNN of `conv_channels`, read
-    out as `keypoints` spatial-softmax keypoints; see `agents.low_level`)."""
+    `head`: a registered head (`agents.heads`: `gcbc`, `dp`). `encoder`: how observation and
+    subgoal meet:
+
+    - "top-view-maps" (the CPU presets; `agents.top_view_maps`): a U-Net of `map_channels` over
+      the top views (`top_view_index` in the data's views) gives pick and place maps over the
+      pixels of `workspace` (x_min, x_max, y_min, y_max; pixels map to the table through the top
+      camera's geometry); `gcbc` reads `yaw_bins` yaw bins at the chosen pixels (loss weight
+      `yaw_loss_weight`), `dp` samples the features at its noisy action and trains the maps
+      beside its diffusion loss with weight `map_loss_weight`; `flip_augment` trains both on
+      samples mirrored at random about the workspace's axes, `reverse_augment` on pick-and-place
+      samples played backwards (subgoal and observation, place and pick swapped);
+    - "cross-attention" (§E.2: a ViT on each image, observation tokens querying subgoal tokens;
+      `patch_size`, `dim`, `heads`, `encoder_layers`, `fusion_blocks`);
+    - "conv-keypoints" (early fusion through a CNN of `conv_channels`, read out as `keypoints`
+      spatial-softmax keypoints).
+
+    `mlp_layers` / `mlp_hidden`: the vector `gcbc` MLP (its Linear layers) and the yaw MLPs of the
+    map `gcbc` (hidden width); `dp_*`: the diffusion policy (diffusion_policy's 100 DDPM steps for
+    training, 10 DDIM steps for sampling; `dp_prediction_type` what the denoiser predicts)."""
 
     part: ClassVar[str] = "low_level"
     head: str = "gcbc"
     encoder: str = "cross-attention"
     conv_channels: tuple[int, ...] = (32, 64, 64)
     keypoints: int = 16
+    map_channels: tuple[int, ...] = (32, 64, 128)
+    top_view_index: int = 1
+    workspace: tuple[float, ...] = DEFAULT_WORKSPACE
+    yaw_bins: int = 36
+    yaw_loss_weight: float = 0.5
+    map_loss_weight: float = 1.0
+    flip_augment: bool = True
+    reverse_augment: bool = True
     num_views: int = 2
     image_size: int = 128
     patch_size: int = 16
@@ -539,17 +568,33 @@ class LowLevelConfig(ConfigBase):
     dp_train_timesteps: int = 100
     dp_inference_steps: int = 10
     dp_beta_schedule: str = "squaredcos_cap_v2"
+    dp_prediction_type: str = "epsilon"
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(warmup_steps=500, total_steps=500_000,
                                                                      batch_size=64))
 
     def validate(self):
-        self._one_of("head", HEADS)
+        self._one_of("head", head_names())
         self._one_of("encoder", LOW_LEVEL_ENCODERS)
-        self._positive("keypoints")
+        self._positive("keypoints", "yaw_bins")
         if not self.conv_channels or not all(c > 0 for c in self.conv_channels):
             self._fail("conv_channels", f"must be positive ints, got {self.conv_channels!r}")
         if self.encoder == "conv-keypoints" and any(c % 8 for c in self.conv_channels):
             self._fail("conv_channels", f"must be multiples of 8 (group norm of 8 groups), got {self.conv_channels!r}")
+        if not self.map_channels or not all(c > 0 for c in self.map_channels):
+            self._fail("map_channels", f"must be positive ints, got {self.map_channels!r}")
+        if self.encoder == "top-view-maps":
+            if not 0 <= self.top_view_index < self.num_views:
+                self._fail("top_view_index", f"must index one of the {self.num_views} views (top-view-maps reads the "
+                                             f"top view), got {self.top_view_index}")
+            if self.image_size % 2 ** (len(self.map_channels) - 1):
+                self._fail("map_channels", f"{len(self.map_channels)} levels halve image_size {self.image_size} "
+                                           f"{len(self.map_channels) - 1} times: it must divide by "
+                                           f"{2 ** (len(self.map_channels) - 1)}")
+        if len(self.workspace) != 4 or not (self.workspace[0] < self.workspace[1] and self.workspace[2] < self.workspace[3]):
+            self._fail("workspace", f"must be (x_min, x_max, y_min, y_max) with min < max, got {self.workspace!r}")
+        for name in ("yaw_loss_weight", "map_loss_weight"):
+            if getattr(self, name) < 0:
+                self._fail(name, f"must be >= 0, got {getattr(self, name)!r}")
         self._positive("num_views", "image_size", "patch_size", "dim", "heads", "encoder_layers", "fusion_blocks",
                        "mlp_layers", "mlp_hidden", "action_dim", "num_end_effectors", "dp_hidden", "dp_layers",
                        "dp_train_timesteps", "dp_inference_steps")
@@ -566,6 +611,10 @@ class LowLevelConfig(ConfigBase):
             self._fail("dp_inference_steps", f"{self.dp_inference_steps} must be <= dp_train_timesteps "
                                              f"{self.dp_train_timesteps}")
         self._one_of("dp_beta_schedule", BETA_SCHEDULES)
+        self._one_of("dp_prediction_type", DP_PREDICTION_TYPES)
+        if self.encoder == "top-view-maps" and (self.action_dim, self.angle_dims) != (6, (2, 5)):
+            self._fail("encoder", "top-view-maps reads primitives (x0, y0, yaw0, x1, y1, yaw1): action_dim 6, "
+                                  f"angle_dims (2, 5); got {self.action_dim}, {self.angle_dims}")
 
 
 @dataclass
@@ -666,10 +715,10 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             optim=dict(lr=1e-3, warmup_steps=10, total_steps=200, batch_size=8),
         ),
         "low_level": dict(
-            encoder="conv-keypoints", conv_channels=(16, 32),
+            encoder="top-view-maps", map_channels=(16, 32), conv_channels=(16, 32),
             image_size=32, patch_size=8, dim=32, encoder_layers=1, heads=2, fusion_blocks=1,
             mlp_layers=3, mlp_hidden=64, dp_hidden=64, dp_layers=3, dp_train_timesteps=50,
-            dp_inference_steps=8,
+            dp_inference_steps=8, dp_prediction_type="sample",
             optim=dict(lr=1e-3, warmup_steps=5, total_steps=200, batch_size=8),
         ),
         "data": {"image_size": 32},
@@ -692,10 +741,10 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             optim=dict(lr=1e-3, warmup_steps=50, total_steps=20_000, batch_size=8),
         ),
         "low_level": dict(
-            encoder="conv-keypoints",
+            encoder="top-view-maps", map_channels=(16, 32, 64),
             image_size=64, patch_size=8, dim=128, encoder_layers=2, heads=4, fusion_blocks=2,
-            mlp_hidden=256, dp_hidden=256, dp_layers=4,
-            optim=dict(lr=1e-3, warmup_steps=50, total_steps=50_000, batch_size=32),
+            mlp_hidden=256, dp_hidden=256, dp_layers=4, dp_prediction_type="sample",
+            optim=dict(lr=1e-3, warmup_steps=50, total_steps=50_000, batch_size=16),
         ),
         "data": {"image_size": 64},
         "inference": {"sampling_steps": 20},
@@ -788,6 +837,11 @@ class CoTDiffusionConfig(ConfigBase):
                 values = {"len(data.views)": len(self.data.views), **values}
             if len(set(values.values())) > 1:
                 problems.append(f"{what} differs: " + ", ".join(f"{p}={v!r}" for p, v in values.items()))
+        ll = self.low_level
+        if ll.encoder == "top-view-maps" and (ll.top_view_index >= len(self.data.views)
+                                              or self.data.views[ll.top_view_index] != "top"):
+            problems.append(f"low_level.top_view_index={ll.top_view_index} must name the 'top' view of "
+                            f"data.views={list(self.data.views)} (low_level.encoder=top-view-maps)")
         if problems:
             raise ValueError("CoTDiffusionConfig: the parts disagree: " + "; ".join(problems))
 
@@ -827,6 +881,8 @@ class CoTDiffusionConfig(ConfigBase):
         changes = {"data.image_size": image_size, "data.views": list(views)}
         changes.update({p: image_size for p in self.AGREEMENT["image_size"]})
         changes.update({p: len(views) for p in self.AGREEMENT["num_views"]})
+        if "top" in views:
+            changes["low_level.top_view_index"] = views.index("top")
         return self.with_overrides(**{p: v for p, v in changes.items() if p not in keep})
 
 

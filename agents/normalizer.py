@@ -77,12 +77,27 @@ class ActionNormalizer(nn.Module):
     def denormalize(self, z: torch.Tensor) -> torch.Tensor:
         """(B, normalized_dim) -> (B, action_dim), positions clamped to the data range."""
         z = self._check(z, self.normalized_dim)
-        self._require_fitted()
-        positions = z[:, self._linear_slots] * self.scale + self.shift
+        positions = self.positions(z)
         actions = z.new_empty(z.shape[0], self.action_dim)
         actions[:, list(self.linear_dims)] = torch.maximum(torch.minimum(positions, self.high), self.low)
         actions[:, list(self.angle_dims)] = torch.atan2(z[:, self._sin_slots], z[:, self._cos_slots])
         return actions
+
+    @property
+    def linear_slots(self) -> list[int]:
+        """Where the position dimensions sit in the normalised vector."""
+        return list(self._linear_slots)
+
+    def positions(self, z: torch.Tensor) -> torch.Tensor:
+        """(B, normalized_dim) -> the position dimensions (B, len(linear_dims)) in world units,
+        not clamped (a noisy sample may lie off the data range)."""
+        self._require_fitted()
+        return z[:, self._linear_slots] * self.scale + self.shift
+
+    def normalize_positions(self, positions: torch.Tensor) -> torch.Tensor:
+        """The inverse of `positions`: world positions (B, len(linear_dims)) -> normalised."""
+        self._require_fitted()
+        return (positions - self.shift) / self.scale
 
     def _require_fitted(self) -> None:
         if not bool(self.fitted):

@@ -18,6 +18,8 @@ from typing import Any
 RUNS_DIR = Path("runs")
 POLICY_DIR = "policy"
 DATA_MANIFEST = "data.json"
+#: RUN/policy/trained_steps.json: {stage: optimiser steps} of the stages `agents.train` trained.
+TRAINED_STEPS = "trained_steps.json"
 #: The method of a run whose data.json names none (runs from before methods were recorded).
 DEFAULT_METHOD = "cotd"
 
@@ -62,6 +64,12 @@ def run_manifest(run: str | Path) -> dict[str, Any] | None:
     return None
 
 
+def trained_steps(policy_dir: str | Path) -> dict[str, int] | None:
+    """{stage: steps} a policy directory's stages were trained for; None if unrecorded."""
+    path = Path(policy_dir) / TRAINED_STEPS
+    return {k: int(v) for k, v in json.loads(path.read_text()).items()} if path.is_file() else None
+
+
 def run_method(run: str | Path) -> str:
     """The method a run was trained with (its data.json's "method"; `DEFAULT_METHOD` if unrecorded)."""
     manifest = run_manifest(run)
@@ -69,4 +77,4 @@ def run_method(run: str | Path) -> str:
 
 
 __all__ = ["RUNS_DIR", "POLICY_DIR", "DATA_MANIFEST", "DEFAULT_METHOD", "new_run_dir", "trained_runs", "latest_run",
-           "run_manifest", "run_method"]
+           "run_manifest", "run_method", "TRAINED_STEPS", "trained_steps"]

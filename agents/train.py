@@ -32,6 +32,7 @@ The run directory:
                             + rng_state_<rank>.pt; written every --save-every steps and at the end
                             of each stage, atomically (a temporary directory renamed)
     RUN/policy/             the trained policy after the last stage (`CoTDiffusionPolicy.from_pretrained`)
+                            and trained_steps.json, {stage: optimiser steps} of the stages trained
     RUN/tokenizer/          the prompt tokenizer, built from the training data's prompts (`agents.tokenizer`)
                             at the run's start (a resumed run keeps its checkpoint's); every checkpoint
                             holds a copy
@@ -77,11 +78,11 @@ from safetensors.torch import load_file, load_model
 from torch.utils.data import DataLoader, Sampler
 from tqdm.auto import tqdm
 
-from agents.config import PART_CONFIGS, CoTDiffusionConfig, PRESETS, config_diff, parse_overrides
+from agents.config import PART_CONFIGS, PRESETS, CoTDiffusionConfig, config_diff, head_names, parse_overrides
 from agents.methods import METHODS, get_method
 from agents.planner import make_lr_scheduler, make_optimizer
 from agents.policy import STAGE_FIELDS, STAGE_PART, STAGES, TOKENIZER_DIR, WEIGHTS_NAME, CoTDiffusionPolicy
-from agents.runs import DATA_MANIFEST, POLICY_DIR, RUNS_DIR, new_run_dir, run_method
+from agents.runs import DATA_MANIFEST, POLICY_DIR, RUNS_DIR, TRAINED_STEPS, new_run_dir, run_method
 from agents.tokenizer import build_prompt_tokenizer, corpus_lines
 from cotd_maniskill.dataset import KeyframeDataset, collate
 from cotd_maniskill.demo_format import DemoFileError
@@ -364,7 +365,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--method", default=None, choices=METHODS.names(),
                    help=f"what to train (default {DEFAULT_METHOD}): " +
                         "; ".join(f"{name} = {METHODS.get(name).summary}" for name in METHODS))
-    p.add_argument("--low-level", default="gcbc", choices=("gcbc", "dp"), help="low-level head")
+    p.add_argument("--low-level", default="gcbc", choices=head_names(), help="low-level head (agents.heads)")
     p.add_argument("--stage", default="all",
                    choices=(*dict.fromkeys(s for name in METHODS for s in METHODS.get(name).stages), "all"),
                    help="the stage to train, or all of the method's in order (default all)")
@@ -509,6 +510,8 @@ def main(argv=None) -> dict[str, Any]:
     if accelerator.is_main_process:
         shutil.rmtree(run / POLICY_DIR, ignore_errors=True)
         accelerator.unwrap_model(policy).save_pretrained(run / POLICY_DIR)
+        # which parts are trained: an evaluation does not score an untrained planner as the method
+        (run / POLICY_DIR / TRAINED_STEPS).write_text(json.dumps(done, indent=1) + "\n")
     accelerator.wait_for_everyone()
     return summary
 

@@ -22,6 +22,7 @@ from transforms3d.euler import euler2quat
 from cotd_maniskill.assets.shapes import ALL_SHAPES, build_object, check_shape
 from cotd_maniskill.assets.textures import check_texture
 from cotd_maniskill.spatula import PandaSpatula
+from cotd_maniskill.top_view import TOP_CAMERA_HEIGHT, top_camera_fov, top_metres_per_pixel  # noqa: F401
 from cotd_maniskill.vulkan import ensure_vulkan
 from cotd_maniskill.workspace import ROBOT_BASE_XY, WORKSPACE
 
@@ -32,24 +33,6 @@ REST_QPOS = {
     "panda_spatula": np.array([0.0, -0.35, 0.0, -2.2, 0.0, 1.85, np.pi / 4]),
 }
 VIEWS = ("front", "top")
-#: The `top` camera looks straight down from this height (m) above the workspace centre.
-TOP_CAMERA_HEIGHT = 2.0
-
-
-def top_camera_fov(height: int, width: int, workspace=WORKSPACE) -> float:
-    """The `top` camera's vertical field of view (radians) for `height` x `width` px images: the
-    workspace plus a 4 cm margin fills the image."""
-    half_extent = 0.5 * max(workspace.size[0] * width / height, workspace.size[1]) + 0.04
-    return float(2 * np.arctan(half_extent / TOP_CAMERA_HEIGHT))
-
-
-def top_metres_per_pixel(height: int, width: int | None = None, workspace=WORKSPACE, z: float = 0.0) -> float:
-    """Metres per pixel of the `top` camera's image on the horizontal plane at height `z` (the
-    table top by default): the pinhole's extent there, 2 (TOP_CAMERA_HEIGHT - z) tan(fovy / 2),
-    over `height` pixels (pixels are square). An object's top face 3 cm up is 1.5 % larger."""
-    width = height if width is None else width
-    fov = top_camera_fov(height, width, workspace)
-    return float(2 * (TOP_CAMERA_HEIGHT - z) * np.tan(fov / 2) / height)
 
 
 @dataclass(frozen=True)

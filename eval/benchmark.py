@@ -43,7 +43,7 @@ from eval import cli_common as cc
 from eval.runner import run_episodes
 
 CSV_FIELDS = ("policy", "kind", "runs", "task", "level", "size", "episodes", "successes", "success", "std",
-              "std_over", "se", "wilson_low", "wilson_high", "mean_primitives", "mean_horizon",
+              "std_over", "se", "wilson_low", "wilson_high", "mean_primitives", "executed", "mean_horizon",
               "episodes_per_min_per_worker", "errors", "labels")
 DEFAULT_TASKS = ("rearrange", "reasoning", "constraints")
 
@@ -95,9 +95,9 @@ def markdown(rows: list[dict], run_rows: list[dict], episodes: int, first_seed: 
         run_policies = list(dict.fromkeys(r["policy"] for r in run_rows))
         out += ["", "### Per run (success %, mean ± per-episode std [95% Wilson])", ""]
         out += _table(run_rows, run_policies, _cell)
-    out += ["", "### Throughput: episodes/min per worker · mean primitives per episode", ""]
+    out += ["", "### Throughput: episodes/min per worker · mean primitives per episode · share executed", ""]
     out += _table(rows, policies, lambda r: f"{r['episodes_per_min_per_worker']:.1f} · {r['mean_primitives']:.2f}"
-                  + (f" ({r['errors']} errors)" if r["errors"] else ""))
+                  f" · {cc.fmt_pct(r['executed'], 0)}%" + (f" ({r['errors']} errors)" if r["errors"] else ""))
     return "\n".join(out) + "\n"
 
 

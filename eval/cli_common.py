@@ -33,6 +33,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from agents.runs import TRAINED_STEPS, trained_steps
 from agents.samplers import SAMPLERS
 from eval.policies import LOW_LEVELS, POLICY_KINDS, PolicyError, PolicySpec, image_spec, policy_dir
 from eval.runner import DEFAULT_EVAL_SEED, LEVELS, SeedOverlapError, check_seeds, check_setting
@@ -124,6 +125,13 @@ def make_spec(**kwargs) -> PolicySpec:
         raise
 
 
+def planner_trained(run: str) -> bool:
+    """False only for a run whose record says its planner stage was never trained (a run that
+    trained the low-level head alone); runs without the record count as trained."""
+    steps = trained_steps(policy_dir(run))
+    return steps is None or steps.get("planner", 0) > 0
+
+
 def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence[str] = ("learned",),
                  sampler: str | None = None, sampling_steps: int | None = None) -> list[Policy]:
     """The policies named on a command line (see the module docstring). A run without a
@@ -138,7 +146,11 @@ def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence
     for name in POLICY_KINDS:
         kind = POLICY_KINDS.get(name)
         if kind.evaluates_runs:
-            trained = [make_spec(kind=name, run=r, sampler=sampler, sampling_steps=sampling_steps) for r in runs]
+            planned = [r for r in runs if planner_trained(r)]
+            for r in sorted(set(runs) - set(planned)):
+                print(f"{r}: its planner was never trained (policy/{TRAINED_STEPS}): not evaluated as {name}; "
+                      f"its low-level head still serves --policy oracle-subgoal", file=sys.stderr)
+            trained = [make_spec(kind=name, run=r, sampler=sampler, sampling_steps=sampling_steps) for r in planned]
             group = f"{name} ({len(trained)} runs)" if len(trained) > 1 else None
             out += [Policy(s, group or s.label) for s in trained]
         elif name in kinds:
@@ -246,7 +258,11 @@ def aggregate(records: Sequence[Mapping[str, Any]], groups: Mapping[str, str] | 
             row.update(pooled, success=float(v.mean()), std=std, se=std, std_over="runs",
                        per_run={k: rates[k] for k in sorted(rates)})
         secs = [r["seconds"] for r in recs if r.get("seconds") is not None]
+        done = [r for r in recs if r.get("primitives")]
         row.update(mean_primitives=_mean(r.get("primitives") for r in recs),
+                   # the share of the primitives tried that the motion planner executed (reachable, grasped)
+                   executed=sum(r["executed"] for r in done) / sum(r["primitives"] for r in done) if done
+                   else float("nan"),
                    mean_horizon=_mean(r.get("horizon") for r in recs),
                    episodes_per_min_per_worker=60.0 / float(np.mean(secs)) if secs and np.mean(secs) > 0
                    else float("nan"),

@@ -90,7 +90,7 @@ from agents.samplers import SAMPLERS
 from cotd_maniskill.dataset import KeyframeDataset, residual_mask
 from cotd_maniskill.demo_format import DemoFileError
 from cotd_maniskill.inspect import scan
-from cotd_maniskill.tabletop_env import top_metres_per_pixel
+from cotd_maniskill.top_view import top_metres_per_pixel
 from eval.media import label_font, view_tile
 from eval.image_metrics import CLIPScorer, InceptionFeatures, fid, mse, psnr, ssim
 

@@ -101,7 +101,10 @@ def test_one_config_with_dotted_overrides_and_named_mismatches(dataset):
         CoTDiffusionConfig.from_preset("cpu-tiny", **{"planner.embed_dim": 64})
     with pytest.raises(ValueError, match=r"image_size differs: data\.image_size=64, planner\.image_size=32"):
         CoTDiffusionConfig.from_preset("cpu-tiny").for_data(64, ("front", "top"), keep={"planner.image_size"})
-    adapted = CoTDiffusionConfig.from_preset("cpu-small").for_data(32, ("front",))
+    with pytest.raises(ValueError, match=r"top-view-maps reads the top view"):
+        CoTDiffusionConfig.from_preset("cpu-small").for_data(32, ("front",))
+    adapted = CoTDiffusionConfig.from_preset("cpu-small", **{"low_level.encoder": "conv-keypoints"}).for_data(
+        32, ("front",))
     assert {adapted.get(p) for p in adapted.AGREEMENT["image_size"]} == {32}
     assert {adapted.get(p) for p in adapted.AGREEMENT["num_views"]} == {1}
     assert config_diff(cfg.to_dict(), cfg.with_overrides(**{"low_level.head": "gcbc"}).to_dict()) == [

@@ -20,7 +20,7 @@ from agents.planner import planner_condition
 from agents.policy import CoTDiffusionPolicy
 from cotd_maniskill import gen_demos
 from cotd_maniskill.dataset import KeyframeDataset
-from cotd_maniskill.tabletop_env import top_metres_per_pixel
+from cotd_maniskill.top_view import top_metres_per_pixel
 from cotd_maniskill.workspace import WORKSPACE
 from eval import image_metrics as im
 from eval import subgoal_quality as sq

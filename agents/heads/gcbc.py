@@ -1,0 +1,118 @@
+"""`gcbc`: goal-conditioned behaviour cloning, deterministic.
+
+- On a feature vector (`cfg.encoder` "cross-attention" or "conv-keypoints"): an MLP regressing
+  the normalised action (MSE; the reference's §E.2, 5 layers).
+- On the top-view maps (`cfg.encoder` "top-view-maps", `agents.top_view_maps`): pick / push-start
+  and place / push-end pixels by cross-entropy over the maps, the yaws as bins read from the
+  features at those pixels: the grasp yaw over [0, pi) (a parallel gripper grasps the same turned
+  by pi, and the primitive tries other grasp yaws itself), the object's turn yaw1 - yaw0 over
+  the full circle. Acting: the refined argmax of each map, the argmax bin of each yaw.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from agents.config import LowLevelConfig
+from agents.heads import HEADS
+from agents.low_level_encoders import VectorFeature, mlp
+from agents.normalizer import ActionNormalizer
+from agents.top_view_maps import TopViewMaps, random_flips, random_reversals, refined_argmax, sample_features
+
+PICK, PLACE = slice(0, 2), slice(3, 5)  # action = (pose0 x, y, yaw, pose1 x, y, yaw)
+
+
+def wrap_angle(a: torch.Tensor) -> torch.Tensor:
+    """Angles to [-pi, pi)."""
+    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+
+
+class YawBins:
+    """`bins` equal bins around a circle of `period` (2 pi, or pi for a grasp), bin i centred on
+    i * period / bins, so that no turn and quarter turns fall on a centre: the index of an angle,
+    the angle of a bin (in [-period / 2, period / 2))."""
+
+    def __init__(self, bins: int, period: float):
+        self.bins, self.period = bins, period
+
+    def index(self, angle: torch.Tensor) -> torch.Tensor:
+        return torch.round(angle / (self.period / self.bins)).long().remainder(self.bins)
+
+    def angle(self, index: torch.Tensor) -> torch.Tensor:
+        a = index.to(torch.float32) * (self.period / self.bins)
+        return torch.remainder(a + self.period / 2, self.period) - self.period / 2
+
+
+class VectorGCBC(nn.Module):
+    """An MLP on the fused feature regressing the normalised action."""
+
+    def __init__(self, cfg: LowLevelConfig):
+        super().__init__()
+        self.feature = VectorFeature(cfg)
+        out_dim = cfg.action_dim + len(cfg.angle_dims)
+        self.mlp = mlp([cfg.dim] + [cfg.mlp_hidden] * (cfg.mlp_layers - 1) + [out_dim])
+
+    def loss(self, obs_rgb, goal_rgb, end_effector, action, normalizer: ActionNormalizer, generator=None):
+        loss = F.mse_loss(self.mlp(self.feature(obs_rgb, goal_rgb, end_effector)), normalizer.normalize(action))
+        return loss, {"loss": loss.item()}
+
+    def act(self, obs_rgb, goal_rgb, end_effector, normalizer: ActionNormalizer, generator=None):
+        return normalizer.denormalize(self.mlp(self.feature(obs_rgb, goal_rgb, end_effector)))
+
+
+class MapGCBC(nn.Module):
+    """Pick and place maps over the top view and yaw bins at the chosen pixels."""
+
+    def __init__(self, cfg: LowLevelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.maps = TopViewMaps(cfg)
+        c = self.maps.channels
+        self.grasp_bins = YawBins(cfg.yaw_bins, math.pi)
+        self.turn_bins = YawBins(cfg.yaw_bins, 2 * math.pi)
+        self.grasp_yaw = mlp([c, cfg.mlp_hidden, cfg.yaw_bins])
+        self.turn_yaw = mlp([2 * c, cfg.mlp_hidden, cfg.yaw_bins])
+
+    def _yaw_logits(self, features, pick_rc, place_rc):
+        at = sample_features(features, self.maps.grid, torch.stack([pick_rc, place_rc], dim=1))  # (B, 2, C)
+        return self.grasp_yaw(at[:, 0]), self.turn_yaw(at.flatten(1))
+
+    def loss(self, obs_rgb, goal_rgb, end_effector, action, normalizer: ActionNormalizer = None, generator=None):
+        action = action.float()
+        grid = self.maps.grid
+        if self.training and self.cfg.flip_augment:
+            obs_rgb, goal_rgb, action = random_flips(obs_rgb, goal_rgb, action, grid, generator)
+        if self.training and self.cfg.reverse_augment:
+            obs_rgb, goal_rgb, action = random_reversals(obs_rgb, goal_rgb, action, end_effector, generator)
+        pick_rc, place_rc = grid.to_pixel(action[:, PICK]), grid.to_pixel(action[:, PLACE])
+        out = self.maps(obs_rgb, goal_rgb, end_effector, pick_rc=pick_rc)
+        map_loss, info = self.maps.loss(out, pick_rc, place_rc)
+        grasp_logits, turn_logits = self._yaw_logits(out.features, pick_rc, place_rc)
+        yaw0, yaw1 = action[:, 2], action[:, 5]
+        grasp_target = self.grasp_bins.index(yaw0)
+        turn_target = self.turn_bins.index(wrap_angle(yaw1 - yaw0))
+        yaw_loss = F.cross_entropy(grasp_logits, grasp_target) + F.cross_entropy(turn_logits, turn_target)
+        loss = map_loss + self.cfg.yaw_loss_weight * yaw_loss
+        with torch.no_grad():
+            turn = self.turn_bins.angle(turn_logits.argmax(dim=1))
+            turn_deg = wrap_angle(turn - wrap_angle(yaw1 - yaw0)).abs().mean().item() * 180 / math.pi
+        return loss, {"loss": loss.item(), **info, "yaw_loss": yaw_loss.item(), "turn_deg": turn_deg}
+
+    def act(self, obs_rgb, goal_rgb, end_effector, normalizer: ActionNormalizer = None, generator=None):
+        grid = self.maps.grid
+        out = self.maps(obs_rgb, goal_rgb, end_effector)
+        place_rc = refined_argmax(out.place_logits)
+        grasp_logits, turn_logits = self._yaw_logits(out.features, out.pick_rc, place_rc)
+        yaw0 = self.grasp_bins.angle(grasp_logits.argmax(dim=1))
+        yaw1 = wrap_angle(yaw0 + self.turn_bins.angle(turn_logits.argmax(dim=1)))
+        p0, p1 = grid.to_table(out.pick_rc), grid.to_table(place_rc)
+        return torch.cat([p0, yaw0[:, None], p1, yaw1[:, None]], dim=1)
+
+
+@HEADS.register("gcbc")
+def build(cfg: LowLevelConfig) -> nn.Module:
+    return MapGCBC(cfg) if cfg.encoder == "top-view-maps" else VectorGCBC(cfg)

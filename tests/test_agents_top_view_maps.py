@@ -1,0 +1,256 @@
+"""The dense top-view low-level heads (`agents.top_view_maps`, `agents.heads`) and the top
+camera's pixel <-> table map (`cotd_maniskill.top_view`)."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from agents.config import DEFAULT_WORKSPACE, LowLevelConfig
+from agents.heads import HEADS
+from agents.low_level import LowLevelPolicy
+from agents.top_view_maps import bilinear_target, refined_argmax
+from cotd_maniskill.top_view import pixel_to_table, table_to_pixel, workspace_pixel_mask
+from cotd_maniskill.workspace import WORKSPACE
+
+SIZES = (32, 64, 128)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread(one_torch_thread):
+    """Every test here runs on one torch thread (see conftest)."""
+
+
+# ------------------------------------------------------------------------------ the map
+def test_default_workspace_is_the_worlds():
+    assert DEFAULT_WORKSPACE == (WORKSPACE.x_min, WORKSPACE.x_max, WORKSPACE.y_min, WORKSPACE.y_max)
+
+
+@pytest.mark.parametrize("size", SIZES)
+def test_pixel_table_round_trip_and_orientation(size):
+    rc = np.random.default_rng(0).uniform(0, size - 1, (50, 2))
+    assert np.allclose(table_to_pixel(pixel_to_table(rc, size), size), rc)
+    assert torch.allclose(table_to_pixel(pixel_to_table(torch.tensor(rc), size), size), torch.tensor(rc))
+    centre = table_to_pixel(WORKSPACE.center, size)
+    assert np.allclose(centre, [(size - 1) / 2, (size - 1) / 2])
+    # image up = +x, image left = +y
+    far, left = table_to_pixel(np.array([[0.1, 0.0], [-0.1, 0.3]]), size)
+    assert far[0] < centre[0] and left[1] < centre[1]
+    mask = workspace_pixel_mask(size)
+    rows, cols = np.nonzero(mask)
+    assert mask.sum() == (rows.max() - rows.min() + 1) * (cols.max() - cols.min() + 1)  # a rectangle
+    assert 0.3 < mask.mean() < 0.7  # the workspace, not the whole table
+
+
+@pytest.mark.parametrize("size", SIZES)
+def test_known_table_points_land_on_their_pixels(size):
+    """The camera's own projection (its intrinsics and pose in the simulator) puts table points
+    where `table_to_pixel` says, within half a pixel."""
+    import cotd_maniskill.tabletop_env  # noqa: F401  (registers the world)
+
+    env = gym.make("CotdTabletop-v1", obs_mode="rgb", camera_size=size)
+    try:
+        env.reset(seed=0)
+        params = env.unwrapped.scene.sensors["top"].get_params()
+        extrinsic, intrinsic = params["extrinsic_cv"][0].double().numpy(), params["intrinsic_cv"][0].double().numpy()
+    finally:
+        env.close()
+    xy = np.array([[WORKSPACE.x_min, WORKSPACE.y_min], [WORKSPACE.x_max, WORKSPACE.y_max], [-0.12, 0.07],
+                   [0.05, -0.21]])
+    points = np.concatenate([xy, np.zeros((len(xy), 1)), np.ones((len(xy), 1))], axis=1)
+    uvw = intrinsic @ (extrinsic @ points.T)
+    uv = (uvw[:2] / uvw[2]).T  # OpenCV: u = column, v = row, pixel (0, 0) spans [0, 1)
+    projected_rc = uv[:, ::-1] - 0.5
+    assert np.abs(projected_rc - table_to_pixel(xy, size)).max() < 0.5
+
+
+def test_bilinear_target_and_refined_argmax_recover_sub_pixel_positions():
+    rc = torch.tensor([[3.25, 7.5], [10.0, 2.9]])
+    target = bilinear_target(rc, 16)
+    assert torch.allclose(target.sum(1), torch.ones(2))
+    rows, cols = torch.meshgrid(torch.arange(16.0), torch.arange(16.0), indexing="ij")
+    mean = torch.stack([(target * rows.flatten()).sum(1), (target * cols.flatten()).sum(1)], dim=1)
+    assert torch.allclose(mean, rc, atol=1e-5)
+    # logits that are the log of the target: the refined argmax is the target's mean near its peak
+    got = refined_argmax(target.clamp_min(1e-9).log().reshape(2, 16, 16))
+    assert torch.allclose(got, rc, atol=1e-3)
+
+
+# ------------------------------------------------------------------------------ the heads
+def config(head: str, **overrides) -> LowLevelConfig:
+    return LowLevelConfig.from_preset("cpu-tiny", head=head, encoder="top-view-maps", **overrides)
+
+
+def moved_squares(n: int, size: int = 32, side: int = 3, seed: int = 0):
+    """n (x_prev, x_cur, action): a square leaves one place of the top view's workspace and appears
+    at another, turned by a quarter turn or not (drawn as a bar that turns); the action is its old
+    and new centre mapped to the table, yaw0 0 and yaw1 the turn."""
+    g = torch.Generator().manual_seed(seed)
+    background = torch.randint(60, 120, (n, 2, 3, size, size), dtype=torch.uint8, generator=g)
+    prev, cur = background.clone(), background.clone()
+    rows, cols = np.nonzero(workspace_pixel_mask(size))
+    r = torch.randint(int(rows.min()) + 1, int(rows.max()) - side, (n, 2), generator=g)
+    c = torch.randint(int(cols.min()) + 1, int(cols.max()) - side, (n, 2), generator=g)
+    turned = torch.randint(0, 2, (n,), generator=g).bool()
+    colour = torch.tensor([230, 200, 30], dtype=torch.uint8)[:, None, None]
+    for i in range(n):
+        prev[i, :, :, r[i, 0]:r[i, 0] + side, c[i, 0]:c[i, 0] + side] = colour
+        prev[i, :, 0, r[i, 0] + 1, c[i, 0]:c[i, 0] + side] = 20  # a bar along the columns
+        cur[i, :, :, r[i, 1]:r[i, 1] + side, c[i, 1]:c[i, 1] + side] = colour
+        if turned[i]:
+            cur[i, :, 0, r[i, 1]:r[i, 1] + side, c[i, 1] + 1] = 20
+        else:
+            cur[i, :, 0, r[i, 1] + 1, c[i, 1]:c[i, 1] + side] = 20
+    rc = torch.stack([r, c], dim=-1).double() + (side - 1) / 2
+    xy = pixel_to_table(rc, size).float()
+    yaw1 = torch.where(turned, math.pi / 2, 0.0)
+    action = torch.stack([xy[:, 0, 0], xy[:, 0, 1], torch.zeros(n), xy[:, 1, 0], xy[:, 1, 1], yaw1], dim=1)
+    return prev, cur, action
+
+
+def fit(policy: LowLevelPolicy, prev, cur, action, steps: int, batch: int = 16, lr: float = 3e-3):
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=lr)
+    g = torch.Generator().manual_seed(1)
+    ee = torch.zeros(len(action), dtype=torch.long)
+    for _ in range(steps):
+        idx = torch.randint(0, len(action), (min(batch, len(action)),), generator=g)
+        loss, _ = policy(prev[idx], cur[idx], ee[idx], action[idx], generator=g)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    return policy.eval()
+
+
+def errors_cm(got: torch.Tensor, truth: torch.Tensor) -> tuple[float, float]:
+    pick = 100 * (got[:, 0:2] - truth[:, 0:2]).norm(dim=1)
+    place = 100 * (got[:, 3:5] - truth[:, 3:5]).norm(dim=1)
+    return pick.max().item(), place.max().item()
+
+
+def test_heads_registry_lists_both_and_refuses_others():
+    assert HEADS.names() == ("gcbc", "dp")
+    with pytest.raises(ValueError, match=r"LowLevelConfig\.head must be one of \('gcbc', 'dp'\)"):
+        config("transporter")
+
+
+@pytest.mark.parametrize("head", ["gcbc", "dp"])
+def test_head_overfits_a_few_samples_to_their_actions(head):
+    torch.manual_seed(0)
+    prev, cur, action = moved_squares(4)
+    policy = LowLevelPolicy(config(head))
+    policy.normalizer.fit(action)
+    fit(policy, prev, cur, action, steps=150, batch=4)
+    got = policy.act(prev, cur, torch.zeros(4, dtype=torch.long), generator=torch.Generator().manual_seed(0))
+    pick, place = errors_cm(got, action)
+    pixel_cm = 100 * 0.68 / 32  # 2.1 cm at 32 px
+    assert pick < 0.5 * pixel_cm and place < 0.5 * pixel_cm, (pick, place)
+    if head == "gcbc":  # yaw bins of 10 degrees: the turn within one bin
+        turn = torch.remainder(got[:, 5] - got[:, 2] - (action[:, 5] - action[:, 2]) + math.pi, 2 * math.pi) - math.pi
+        assert turn.abs().max() < math.radians(10)
+
+
+@pytest.mark.parametrize("head", ["gcbc", "dp"])
+def test_head_learns_where_to_pick_and_place_on_held_out_squares(head):
+    torch.manual_seed(0)
+    prev, cur, action = moved_squares(128)
+    policy = LowLevelPolicy(config(head))
+    policy.normalizer.fit(action)
+    fit(policy, prev, cur, action, steps=80)
+    test_prev, test_cur, truth = moved_squares(32, seed=2)
+    got = policy.act(test_prev, test_cur, torch.zeros(32, dtype=torch.long), generator=torch.Generator().manual_seed(0))
+    pick = 100 * (got[:, 0:2] - truth[:, 0:2]).norm(dim=1)
+    place = 100 * (got[:, 3:5] - truth[:, 3:5]).norm(dim=1)
+    assert pick.median() < 1.5 and place.median() < 1.5, (pick.median(), place.median())
+
+
+@pytest.mark.parametrize("head", ["gcbc", "dp"])
+def test_actions_never_leave_the_workspace(head):
+    """Untrained, on noise, on a subgoal identical to the observation: every pick and place is on
+    the workspace, finite, and the same for the same input."""
+    torch.manual_seed(0)
+    policy = LowLevelPolicy(config(head))
+    far = torch.tensor([[-5.0, -5.0, 0.0, 5.0, 5.0, 0.0], [5.0, 5.0, 3.0, -5.0, -5.0, -3.0]])
+    policy.normalizer.fit(far)  # a data range far larger than the workspace
+    policy.eval()
+    g = torch.Generator().manual_seed(3)
+    obs = torch.randint(0, 256, (8, 2, 3, 32, 32), dtype=torch.uint8, generator=g)
+    goal = torch.randint(0, 256, (8, 2, 3, 32, 32), dtype=torch.uint8, generator=g)
+    ee = torch.tensor([0, 1] * 4)
+    for o, gl in ((obs, goal), (obs, obs)):
+        action = policy.act(o, gl, ee, generator=torch.Generator().manual_seed(0))
+        assert torch.isfinite(action).all()
+        for dims in ((0, 1), (3, 4)):
+            x, y = action[:, dims[0]], action[:, dims[1]]
+            assert ((x >= WORKSPACE.x_min) & (x <= WORKSPACE.x_max) & (y >= WORKSPACE.y_min) & (y <= WORKSPACE.y_max)).all()
+        again = policy.act(o, gl, ee, generator=torch.Generator().manual_seed(0))
+        assert torch.equal(action, again)
+
+
+@pytest.mark.parametrize("head", ["gcbc", "dp"])
+def test_map_head_save_load_gives_identical_actions(tmp_path, head):
+    torch.manual_seed(0)
+    prev, cur, action = moved_squares(6)
+    policy = LowLevelPolicy(config(head))
+    policy.normalizer.fit(action)
+    fit(policy, prev, cur, action, steps=3)
+    policy.save_pretrained(tmp_path / head)
+    loaded = LowLevelPolicy.from_pretrained(tmp_path / head).eval()
+    ee = torch.zeros(6, dtype=torch.long)
+    acts = [m.act(prev, cur, ee, generator=torch.Generator().manual_seed(0)) for m in (policy, loaded)]
+    assert torch.equal(acts[0], acts[1])
+
+
+def test_images_of_another_resolution_or_view_count_are_refused_naming_both():
+    policy = LowLevelPolicy(config("gcbc")).eval()
+    policy.normalizer.fit(moved_squares(4)[2])
+    for shape in ((1, 2, 3, 64, 64), (1, 1, 3, 32, 32)):
+        images = torch.zeros(shape, dtype=torch.uint8)
+        with pytest.raises(ValueError, match=r"trained on uint8 images \(B, 2, 3, 32, 32\).*got torch.uint8 \(1, "):
+            policy.act(images, images, torch.zeros(1, dtype=torch.long))
+
+
+def test_top_view_maps_need_the_top_view_in_the_data():
+    from agents.config import CoTDiffusionConfig
+
+    cfg = CoTDiffusionConfig.from_preset("cpu-tiny")
+    assert cfg.for_data(32, ("top", "front")).low_level.top_view_index == 0
+    with pytest.raises(ValueError, match=r"low_level\.top_view_index=1 must name the 'top' view"):
+        cfg.with_overrides(**{"data.views": ["front", "side"]})
+
+
+def test_random_flips_mirror_the_images_and_the_primitive_alike():
+    """After a flip the demonstrated pick and place still sit on the square, and the turn is
+    mirrored."""
+    from agents.top_view_maps import TopViewGrid, random_flips
+
+    prev, cur, action = moved_squares(64)
+    action[:, 2] = 0.3  # a grasp yaw, so its mirror is seen
+    grid = TopViewGrid(config("gcbc"))
+    f_prev, f_cur, f_action = random_flips(prev, cur, action, grid, torch.Generator().manual_seed(0))
+    flipped = ~torch.isclose(f_action, action).all(dim=1)
+    assert 10 < flipped.sum() < 64
+    colour = torch.tensor([230, 200, 30], dtype=torch.uint8)
+    for images, dims in ((f_prev, slice(0, 2)), (f_cur, slice(3, 5))):
+        rc = grid.to_pixel(f_action[:, dims]).round().long()
+        at = images[torch.arange(64), 1, :, rc[:, 0], rc[:, 1]]  # (64, 3) top view at the position
+        on_square = (at == colour).all(dim=1) | (at[:, 0] == 20)
+        assert on_square.all()
+    turn = lambda a: torch.remainder(a[:, 5] - a[:, 2] + math.pi, 2 * math.pi) - math.pi  # noqa: E731
+    assert torch.allclose(turn(f_action).abs(), turn(action).abs(), atol=1e-5)
+
+
+def test_random_reversals_play_pick_and_place_backwards_and_keep_pushes():
+    from agents.top_view_maps import random_reversals
+
+    prev, cur, action = moved_squares(64)
+    ee = torch.tensor([0, 1] * 32)
+    r_prev, r_cur, r_action = random_reversals(prev, cur, action, ee, torch.Generator().manual_seed(0))
+    reversed_ = torch.tensor([not torch.equal(r_prev[i], prev[i]) for i in range(64)])
+    assert not reversed_[ee == 1].any() and 5 < reversed_[ee == 0].sum() < 32
+    assert torch.equal(r_prev[reversed_], cur[reversed_]) and torch.equal(r_cur[reversed_], prev[reversed_])
+    assert torch.equal(r_action[reversed_], action[reversed_][:, [3, 4, 5, 0, 1, 2]])
+    assert torch.equal(r_action[~reversed_], action[~reversed_])
