@@ -526,7 +526,8 @@ class LowLevelConfig(ConfigBase):
       `yaw_loss_weight`), `dp` samples the features at its noisy action and trains the maps
       beside its diffusion loss with weight `map_loss_weight`; `flip_augment` trains both on
       samples mirrored at random about the workspace's axes, `reverse_augment` on pick-and-place
-      samples played backwards (subgoal and observation, place and pick swapped);
+      samples played backwards (subgoal and observation, place and pick swapped),
+      `colour_augment` on recoloured samples (RGB channels permuted, brightness scaled);
     - "cross-attention" (§E.2: a ViT on each image, observation tokens querying subgoal tokens;
       `patch_size`, `dim`, `heads`, `encoder_layers`, `fusion_blocks`);
     - "conv-keypoints" (early fusion through a CNN of `conv_channels`, read out as `keypoints`
@@ -549,6 +550,7 @@ class LowLevelConfig(ConfigBase):
     map_loss_weight: float = 1.0
     flip_augment: bool = True
     reverse_augment: bool = True
+    colour_augment: bool = True
     num_views: int = 2
     image_size: int = 128
     patch_size: int = 16

@@ -17,7 +17,8 @@ regressing a coordinate:
 Trained by cross-entropy against the demonstrated pixel (a bilinear target over the four pixels
 around the continuous position, so the sub-pixel position is learnt too), on samples mirrored at
 random about the workspace's axes (`random_flips`, `cfg.flip_augment`) and played backwards
-(`random_reversals`, `cfg.reverse_augment`); the place map is fed
+(`random_reversals`, `cfg.reverse_augment`) and recoloured (`random_colours`,
+`cfg.colour_augment`); the place map is fed
 the demonstrated pick (teacher forcing) in training and the predicted one when acting. A pixel
 maps to table (x, y) through the camera's own geometry (`cotd_maniskill.top_view`): nothing
 about that mapping is learnt. The action position is the argmax pixel refined by the
@@ -206,6 +207,25 @@ def random_reversals(obs_rgb: torch.Tensor, goal_rgb: torch.Tensor, action: torc
     obs_rgb[reverse], goal_rgb[reverse] = goal_rgb[reverse], obs_rgb[reverse]
     action[reverse] = action[reverse][:, [3, 4, 5, 0, 1, 2]]
     return obs_rgb, goal_rgb, action
+
+
+def random_colours(obs_rgb: torch.Tensor, goal_rgb: torch.Tensor, generator: torch.Generator | None = None):
+    """Recolour each sample's observation and subgoal alike: a random permutation of the RGB
+    channels and a random brightness in [0.8, 1.2]. Where something left and where it appeared
+    do not depend on the colours, and the L2 levels show objects in textures never seen with
+    them (measured on pick-in-order without it: 76 % of L1 episodes solved on oracle subgoals,
+    24 % of L2)."""
+    b = obs_rgb.shape[0]
+    device = generator.device if generator is not None else None
+    order = torch.rand(b, 3, generator=generator, device=device).argsort(dim=1).to(obs_rgb.device)
+    gain = (0.8 + 0.4 * torch.rand(b, generator=generator, device=device)).to(obs_rgb.device)
+
+    def recolour(images):
+        idx = order[:, None, :, None, None].expand(-1, images.shape[1], -1, *images.shape[-2:])
+        out = images.gather(2, idx).float() * gain[:, None, None, None, None]
+        return out.round().clamp(0, 255).to(torch.uint8)
+
+    return recolour(obs_rgb), recolour(goal_rgb)
 
 
 @dataclass

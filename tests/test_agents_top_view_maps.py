@@ -254,3 +254,15 @@ def test_random_reversals_play_pick_and_place_backwards_and_keep_pushes():
     assert torch.equal(r_prev[reversed_], cur[reversed_]) and torch.equal(r_cur[reversed_], prev[reversed_])
     assert torch.equal(r_action[reversed_], action[reversed_][:, [3, 4, 5, 0, 1, 2]])
     assert torch.equal(r_action[~reversed_], action[~reversed_])
+
+
+def test_random_colours_recolour_observation_and_subgoal_alike():
+    from agents.top_view_maps import random_colours
+
+    prev, cur, _ = moved_squares(16)
+    r_prev, r_cur = random_colours(prev, cur, torch.Generator().manual_seed(0))
+    assert r_prev.dtype == torch.uint8 and r_prev.shape == prev.shape
+    assert not torch.equal(r_prev, prev)
+    # the same recolouring on both: pixels that were equal stay equal, the changed ones change
+    assert torch.equal(r_prev == r_cur, (prev == cur) | (r_prev == r_cur))
+    assert ((prev != cur).any(dim=2) == (r_prev != r_cur).any(dim=2)).float().mean() > 0.99

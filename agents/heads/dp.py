@@ -27,7 +27,7 @@ from agents.config import LowLevelConfig
 from agents.heads import HEADS
 from agents.low_level_encoders import VectorFeature, check_end_effector, mlp
 from agents.normalizer import ActionNormalizer
-from agents.top_view_maps import TopViewMaps, random_flips, random_reversals, refined_argmax, sample_features
+from agents.top_view_maps import TopViewMaps, random_colours, random_flips, random_reversals, refined_argmax, sample_features
 
 PICK, PLACE = slice(0, 2), slice(3, 5)
 
@@ -142,6 +142,8 @@ class MapDP(nn.Module):
             obs_rgb, goal_rgb, action = random_flips(obs_rgb, goal_rgb, action, grid, generator)
         if self.training and self.cfg.reverse_augment:
             obs_rgb, goal_rgb, action = random_reversals(obs_rgb, goal_rgb, action, end_effector, generator)
+        if self.training and self.cfg.colour_augment:
+            obs_rgb, goal_rgb = random_colours(obs_rgb, goal_rgb, generator)
         end_effector = check_end_effector(end_effector.to(obs_rgb.device), obs_rgb.shape[0], self.cfg.num_end_effectors)
         pick_rc, place_rc = grid.to_pixel(action[:, PICK]), grid.to_pixel(action[:, PLACE])
         out = self.maps(obs_rgb, goal_rgb, end_effector, pick_rc=pick_rc)

@@ -21,7 +21,7 @@ from agents.config import LowLevelConfig
 from agents.heads import HEADS
 from agents.low_level_encoders import VectorFeature, mlp
 from agents.normalizer import ActionNormalizer
-from agents.top_view_maps import TopViewMaps, random_flips, random_reversals, refined_argmax, sample_features
+from agents.top_view_maps import TopViewMaps, random_colours, random_flips, random_reversals, refined_argmax, sample_features
 
 PICK, PLACE = slice(0, 2), slice(3, 5)  # action = (pose0 x, y, yaw, pose1 x, y, yaw)
 
@@ -88,6 +88,8 @@ class MapGCBC(nn.Module):
             obs_rgb, goal_rgb, action = random_flips(obs_rgb, goal_rgb, action, grid, generator)
         if self.training and self.cfg.reverse_augment:
             obs_rgb, goal_rgb, action = random_reversals(obs_rgb, goal_rgb, action, end_effector, generator)
+        if self.training and self.cfg.colour_augment:
+            obs_rgb, goal_rgb = random_colours(obs_rgb, goal_rgb, generator)
         pick_rc, place_rc = grid.to_pixel(action[:, PICK]), grid.to_pixel(action[:, PLACE])
         out = self.maps(obs_rgb, goal_rgb, end_effector, pick_rc=pick_rc)
         map_loss, info = self.maps.loss(out, pick_rc, place_rc)
