@@ -24,21 +24,14 @@ are the paper's values):
   EMA 0.999, 128 px).
 
 The CPU presets depart from the paper where its choices do not learn at CPU scale (`paper`
-keeps them all): the planner diffuses the change x_i - x_(i-1) (`target="residual"`) and
-predicts x_0 (`prediction_type="sample"`): on the cpu-small pick-in-order data, 200 steps give
-subgoals at MSE 0.0005 against the true keyframe, where the paper's image target with
-v-prediction gives 0.017 (residual with v: 0.044); epsilon learns slower still (a one-pair
-overfit needs ~800 steps where v needs ~120). The cpu-small planner also starts its last
-convolution at zero (`zero_init_output`: the untrained planner is the copy of x_(i-1)), weighs
-the changed pixels by `change_weight=100` and trains at lr 1e-3, batch 8: with lr 2e-4, batch 16,
-w = 10 and a random last layer, 800 steps left its loss at 0.97x the loss of predicting
-x_i = x_(i-1) (`loss_copy` in the metrics: nothing learnt); with zero-init and lr 1e-3, 257 steps
-reach 0.61x (w = 10) and 0.49x (w = 100). The low-level head uses the early-fusion
-`encoder="conv-keypoints"`: after 600 steps its pick and place positions are 2.4 / 2.8 cm off
-on held-out seeds, where the cross-attention head still predicted the mean action (18 cm).
-cpu-small's object encoder adds Fourier features of the bounding box (`bbox_fourier_bands=6`):
-a mask decoder fed the dragged object's observation token then learns its position 5-15x
-better in R^2 over the same 1200 steps (see `ObjectEncoderConfig`).
+keeps them all): the planner diffuses the change x_i - x_(i-1) (`planner.target="residual"`)
+and predicts x_0 (`planner.prediction_type="sample"`); cpu-small's planner also starts its last
+convolution at zero (`zero_init_output`), weighs the changed pixels (`change_weight=100`) and
+trains at lr 1e-3, batch 8; the low-level heads read dense maps over the top view
+(`low_level.encoder="top-view-maps"`); cpu-small's object encoder adds Fourier features of the
+bounding boxes (`object_encoder.bbox_fourier_bands=6`). Measured:
+docs/results.md#the-cpu-presets-departures-from-the-paper and
+docs/results.md#the-planners-change-weight-and-zero-initialised-output.
 
     cfg = CoTDiffusionConfig.from_preset("cpu-tiny", **{"planner.guidance_scale": 3.0},
                                          low_level={"head": "dp"})
@@ -48,7 +41,8 @@ better in R^2 over the same 1200 steps (see `ObjectEncoderConfig`).
 
 To add a part: subclass `ConfigBase` as a dataclass, add it to `CONFIG_CLASSES` (and to
 `PART_CONFIGS` if the alignment model uses it), its fields per preset to `PRESETS` (a part
-missing from a preset takes its defaults) and a field to `CoTDiffusionConfig`.
+missing from a preset takes its defaults), the paths of the fields it shares with other parts
+(embed_dim, image_size, ...) to `SHARED_FIELDS`, and a field to `CoTDiffusionConfig`.
 """
 
 from __future__ import annotations
@@ -273,8 +267,8 @@ class ObjectEncoderConfig(ConfigBase):
     vit_heads: int = 24
     bbox_dim: int = 768  # width and output of the 2-layer bounding-box MLP
     # > 0: the box MLP also sees sin / cos of 2^k * pi * each box coordinate, k < bbox_fourier_bands
-    # (0: the raw box alone, VIMA's encoder). cpu-small uses 6: with them a decoder fed the dragged
-    # object's token reaches held-out position R^2 0.37 / 0.46 (x / y) in 1200 steps, without 0.08 / 0.03
+    # (0: the raw box alone, VIMA's encoder; cpu-small: 6, measured in
+    # docs/results.md#the-cpu-presets-departures-from-the-paper)
     bbox_fourier_bands: int = 0
 
     def validate(self):
@@ -425,21 +419,23 @@ class PlannerConfig(ConfigBase):
     blocks; the mid block, at the lowest resolution, always has one. `attention_heads` is the
     number of heads. §E.1 does not give the UNet's widths; the defaults are a common 128 px
     pixel-space choice. `prediction_type` is what the UNet predicts: "epsilon" (the noise, the
-    paper), "v_prediction" (learns far faster than epsilon at small scale) or "sample" (x_0,
-    the CPU presets).
+    paper), "v_prediction" or "sample" (x_0, the CPU presets).
     `target` is what is diffused: "image", the subgoal x_i itself (the paper), or "residual",
     the change (x_i - x_{i-1}) / 2, which the sampler adds back to x_{i-1}; then the unchanged
     background is the easy zero target and not a copy the UNet must learn pixel for pixel
-    (the CPU presets; see `agents.planner`). `change_weight` w weights the loss at the pixels
-    that change between x_{i-1} and x_i by 1 + w (0: the paper's plain mean); at 64 px the moved
-    object is 0.7 % of the pixels, so with w = 0 the loss barely sees it. But w biases the x_0
-    prediction: where a pixel changes with probability p, the weighted loss is least at a
-    (1 + w) p / (1 + w p) share of the change, not p (w = 100, p = 1 %: half the object's
-    colour), and sampled subgoals come out as smears of the object over every place it might go.
-    Hence train with a large w, then lower it on `--resume` (the field may differ there, it
-    weighs the loss and is not part of the model): see the README's sweep run. `zero_init_output`
+    (the CPU presets; see `agents.planner`). Measured:
+    docs/results.md#the-cpu-presets-departures-from-the-paper.
+    `change_weight` w weights the loss at the pixels that change between x_{i-1} and x_i by
+    1 + w (0: the paper's plain mean), so that a small moved object is not lost in the
+    background. But w biases the x_0 prediction: where a pixel changes with probability p, the
+    weighted loss is least at a (1 + w) p / (1 + w p) share of the change, not p (w = 100,
+    p = 1 %: half the object's colour), and sampled subgoals come out as smears of the object
+    over every place it might go. Hence train with a large w, then lower it on `--resume` (the
+    field may differ there, it weighs the loss and is not part of the model). `zero_init_output`
     starts the UNet's last convolution at zero, so that an untrained residual planner is exactly
-    "copy x_{i-1}" and training spends itself on the pixels that change."""
+    "copy x_{i-1}" and training spends itself on the pixels that change. Measured:
+    docs/results.md#the-planners-change-weight-and-zero-initialised-output and the sweep run,
+    docs/results.md#visual-constraints-sweep-at-l1."""
 
     part: ClassVar[str] = "planner"
     num_views: int = 2
@@ -624,7 +620,9 @@ class DataConfig(ConfigBase):
     """What the model expects of the data (`cotd_maniskill.dataset.KeyframeDataset`): the cameras
     in order (front then top, as the reference's §C.3) and the image side in pixels; every
     part's `num_views` / `image_size` must agree with them. `residual_threshold` is the rgb change
-    that counts as a residual in the mask decoder's targets."""
+    that counts as a residual in the mask decoder's targets: by default the changed-pixel rule's
+    `cotd_maniskill.residual.RESIDUAL_THRESHOLD` (not imported: that module loads torch, and
+    configs load without it; a test checks the two agree)."""
 
     part: ClassVar[str] = "data"
     views: tuple[str, ...] = ("front", "top")
@@ -682,10 +680,28 @@ CONFIG_CLASSES: dict[str, type[ConfigBase]] = {
     **PART_CONFIGS, **{cls.part: cls for cls in (PlannerConfig, LowLevelConfig, DataConfig, InferenceConfig)}}
 
 
+#: The fields that several parts hold and that must agree within one model, by where they live
+#: (`CoTDiffusionConfig` checks them, `for_data` sets image_size and num_views from the data, and
+#: a preset states each once through `_shared`). `num_views` must also equal `len(data.views)`.
+SHARED_FIELDS: dict[str, tuple[str, ...]] = {
+    "embed_dim": tuple(f"{p}.embed_dim" for p in (*PART_CONFIGS, "planner")),
+    "image_size": ("data.image_size", "planner.image_size", "low_level.image_size", "mask_decoder.image_size"),
+    "num_views": ("object_encoder.num_views", "mask_decoder.num_views", "planner.num_views", "low_level.num_views"),
+    "num_end_effectors": ("observation.num_end_effectors", "low_level.num_end_effectors"),
+}
+
+
 # ------------------------------------------------------------------------------ presets
-def _dims(d: int) -> dict[str, dict[str, Any]]:
-    """`embed_dim` of every part that has one: it must agree across the parts of one model."""
-    return {part: {"embed_dim": d} for part in (*PART_CONFIGS, "planner")}
+def _shared(**values) -> dict[str, dict[str, Any]]:
+    """{part: {field: value}} setting each shared field (a key of `SHARED_FIELDS`) in every part
+    that holds it, so that a preset states it once: `_shared(embed_dim=128, image_size=64)`.
+    (`num_views` follows the preset's `data.views`.)"""
+    out: dict[str, dict[str, Any]] = {}
+    for name, value in values.items():
+        for path in SHARED_FIELDS[name]:
+            part, key = path.split(".")
+            out.setdefault(part, {})[key] = value
+    return out
 
 
 def _merge(*layers: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -696,10 +712,12 @@ def _merge(*layers: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
     return out
 
 
-# CPU presets keep attention at <= 16x16 feature maps (DESIGN §2); their planner and low-level
-# departures from the paper are measured in the module docstring.
+# The CPU presets keep the planner's attention at feature maps of at most 16 x 16 (256 tokens per
+# view; self-attention's cost grows with the square of the token count), and depart from the
+# paper where its choices do not learn at CPU scale (the module docstring; measured:
+# docs/results.md#the-cpu-presets-departures-from-the-paper).
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    "cpu-tiny": _merge(_dims(32), {
+    "cpu-tiny": _merge(_shared(embed_dim=32, image_size=32), {
         "object_encoder": {"crop_size": 16, "patch_size": 8, "vit_width": 32, "vit_layers": 1, "vit_heads": 2,
                            "bbox_dim": 16},
         "prompt_encoder": {"d_model": 32, "num_layers": 1, "num_heads": 2, "d_ff": 64, "d_kv": 16, "dropout": 0.0,
@@ -708,25 +726,24 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "alignment": {"fusion_layers": 1, "fusion_heads": 2, "cross_layers": 1, "cross_heads": 2, "mlp_ratio": 2.0,
                       "max_tokens": 128,
                       "optim": dict(lr=1e-3, warmup_steps=10, total_steps=200, batch_size=8)},
-        "mask_decoder": {"image_size": 32, "channels": 32, "min_channels": 8},
+        "mask_decoder": {"channels": 32, "min_channels": 8},
         "progress_head": {"hidden": 32},
         "planner": dict(
-            image_size=32, block_out_channels=(16, 32), attention_levels=(False, True),
+            block_out_channels=(16, 32), attention_levels=(False, True),
             layers_per_block=1, cross_attention_dim=32, attention_heads=2, norm_num_groups=8,
             prediction_type="sample", target="residual",
             optim=dict(lr=1e-3, warmup_steps=10, total_steps=200, batch_size=8),
         ),
         "low_level": dict(
             encoder="top-view-maps", map_channels=(16, 32), conv_channels=(16, 32),
-            image_size=32, patch_size=8, dim=32, encoder_layers=1, heads=2, fusion_blocks=1,
+            patch_size=8, dim=32, encoder_layers=1, heads=2, fusion_blocks=1,
             mlp_layers=3, mlp_hidden=64, dp_hidden=64, dp_layers=3, dp_train_timesteps=50,
             dp_inference_steps=8, dp_prediction_type="sample",
             optim=dict(lr=1e-3, warmup_steps=5, total_steps=200, batch_size=8),
         ),
-        "data": {"image_size": 32},
         "inference": {"sampling_steps": 8},
     }),
-    "cpu-small": _merge(_dims(128), {
+    "cpu-small": _merge(_shared(embed_dim=128, image_size=64), {
         "object_encoder": {"crop_size": 32, "patch_size": 8, "vit_width": 128, "vit_layers": 2, "vit_heads": 4,
                            "bbox_dim": 64, "bbox_fourier_bands": 6},
         "prompt_encoder": {"d_model": 128, "num_layers": 2, "num_heads": 4, "d_ff": 256, "d_kv": 32,
@@ -734,28 +751,27 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "observation": {"hidden": 128},
         "alignment": {"fusion_layers": 2, "fusion_heads": 4, "cross_layers": 2, "cross_heads": 4, "mlp_ratio": 2.0,
                       "optim": dict(lr=3e-4, warmup_steps=200, total_steps=10_000, batch_size=16)},
-        "mask_decoder": {"image_size": 64, "channels": 128, "min_channels": 16},
+        "mask_decoder": {"channels": 128, "min_channels": 16},
         "progress_head": {"hidden": 128},
         "planner": dict(
-            image_size=64, block_out_channels=(32, 64, 128), attention_levels=(False, False, True),
+            block_out_channels=(32, 64, 128), attention_levels=(False, False, True),
             layers_per_block=1, cross_attention_dim=128, attention_heads=4, norm_num_groups=16,
             prediction_type="sample", target="residual", zero_init_output=True, change_weight=100.0,
             optim=dict(lr=1e-3, warmup_steps=50, total_steps=20_000, batch_size=8),
         ),
         "low_level": dict(
             encoder="top-view-maps", map_channels=(16, 32, 64),
-            image_size=64, patch_size=8, dim=128, encoder_layers=2, heads=4, fusion_blocks=2,
+            patch_size=8, dim=128, encoder_layers=2, heads=4, fusion_blocks=2,
             mlp_hidden=256, dp_hidden=256, dp_layers=4, dp_prediction_type="sample",
             optim=dict(lr=1e-3, warmup_steps=50, total_steps=50_000, batch_size=16),
         ),
-        "data": {"image_size": 64},
         "inference": {"sampling_steps": 20},
     }),
     # The dataclass defaults are the paper's values. Note: §C.2's counts at width 768 (2 fusion
     # modules x 3 blocks, 2 cross-attention modules x 3 blocks) give a ~99M-parameter alignment
     # module, not Table 4's "20M"; the text does not say how to reconcile them, so the counts
     # are kept (AlignmentModel has ~222M parameters, 85M of them the from-scratch t5-base encoder).
-    "paper": _dims(768),
+    "paper": _shared(embed_dim=768),
 }
 
 
@@ -820,14 +836,8 @@ class CoTDiffusionConfig(ConfigBase):
     low_level: LowLevelConfig = field(default_factory=LowLevelConfig)
     inference: InferenceConfig = field(default_factory=InferenceConfig)
 
-    #: The fields that must agree, and where they live.
-    AGREEMENT: ClassVar[dict[str, tuple[str, ...]]] = {
-        "embed_dim": tuple(f"{p}.embed_dim" for p in (*PART_CONFIGS, "planner")),
-        "image_size": ("data.image_size", "planner.image_size", "low_level.image_size", "mask_decoder.image_size"),
-        "num_views": ("object_encoder.num_views", "mask_decoder.num_views", "planner.num_views",
-                      "low_level.num_views"),
-        "num_end_effectors": ("observation.num_end_effectors", "low_level.num_end_effectors"),
-    }
+    #: The fields that must agree, and where they live (`SHARED_FIELDS`).
+    AGREEMENT: ClassVar[dict[str, tuple[str, ...]]] = SHARED_FIELDS
 
     def validate(self):
         if self.preset is not None:

@@ -6,8 +6,8 @@ that draws the next subgoal image x_i from the current one x_{i-1}.
           + || x_{i-1} - E_phi(x_i, z_align^i, P) ||   (backward generation)
 
 Each term is the denoising loss of a conditional DDPM, on the noise epsilon by default
-(`prediction_type`; "v_prediction" is offered because at CPU scale it learns far faster: a
-one-pair overfit samples the right image after ~120 steps where epsilon needs ~800):
+(`prediction_type`; "v_prediction" and "sample" (x_0) are offered because at CPU scale they
+learn far faster: docs/results.md#the-cpu-presets-departures-from-the-paper):
 
 - the conditioning image enters by channel concatenation: the UNet input is [x_t, x_cond];
 - the two views are stacked as channels (V views x 3 colours): one UNet pass draws both views,
@@ -22,9 +22,8 @@ one-pair overfit samples the right image after ~120 steps where epsilon needs ~8
 
 With `target="residual"` (the CPU presets) what is diffused is the change r = (x_i - x_{i-1}) / 2
 (in [-1, 1] like an image) and the subgoal is x_{i-1} + 2 r: the unchanged background is then
-r = 0 rather than a pixel-exact copy of the condition that the UNet has to learn. Measured on
-the cpu-small pick-in-order run, an image-target planner after 1000 steps still redraws the
-whole scene with speckle noise and loses to copying x_{i-1}; see the README's figures.
+r = 0 rather than a pixel-exact copy of the condition that the UNet has to learn (measured:
+docs/results.md#the-cpu-presets-departures-from-the-paper).
 
 Sampling lives in `agents.samplers`. Images go in and come out as uint8 (B, V, 3, H, W).
 

@@ -16,7 +16,8 @@ an interrupted `make demo` continues where it stopped. The defaults are sized to
 few minutes on a 2-core machine; they show that every part works end to end, not what the
 method reaches: a cpu-tiny model trained for a few hundred steps on two dozen episodes at 32 px
 solves nothing in the closed loop (nor does its low-level head on oracle subgoals), and only
-the oracle ceiling line is high. For real numbers: the full-scale commands in the README.
+the oracle ceiling line is high. For real numbers: docs/results.md (the full-scale commands:
+README.md#commands).
 
     python -m eval.pipeline                         # the default: reasoning, sizes 1 2 3, cpu-tiny
     python -m eval.pipeline --task constraints --sizes 1 2 --steps 400 --out outputs/sweep-demo

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from agents.config import PlannerConfig
+from agents.config import DataConfig, PlannerConfig
 from agents.planner import VisualPlanner, images_to_model
 from cotd_maniskill.residual import RESIDUAL_THRESHOLD, residual_mask, rgb_changed
 
@@ -58,3 +58,9 @@ def test_planner_change_weights_follow_the_rule():
     assert 0 < changed.float().mean() < 1
     expected = (1 + 9.0 * changed.float())[:, :, None].expand(1, 2, 3, 16, 16).reshape(1, 6, 16, 16)
     assert torch.equal(weights, expected)
+
+
+def test_data_config_default_is_the_rule():
+    """`DataConfig.residual_threshold` states the rule's threshold as a literal (`agents.config`
+    loads without torch); it must stay the rule's."""
+    assert DataConfig().residual_threshold == RESIDUAL_THRESHOLD
