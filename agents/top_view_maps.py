@@ -283,6 +283,23 @@ class TopViewMaps(nn.Module):
             pick_rc = refined_argmax(pick_logits)
         return MapOutput(features, pick_logits, pick_rc, self.place_logits(features, pick_rc))
 
+    def training_forward(self, obs_rgb, goal_rgb, end_effector, action, generator=None):
+        """The maps of a training batch: the samples augmented as the config says (in training
+        mode), the place stream given the demonstrated pick. Returns (out, action, pick_rc,
+        place_rc, map loss, info) with the augmented action and its pixels."""
+        action = action.float()
+        cfg = self.cfg
+        if self.training and cfg.flip_augment:
+            obs_rgb, goal_rgb, action = random_flips(obs_rgb, goal_rgb, action, self.grid, generator)
+        if self.training and cfg.reverse_augment:
+            obs_rgb, goal_rgb, action = random_reversals(obs_rgb, goal_rgb, action, end_effector, generator)
+        if self.training and cfg.colour_augment:
+            obs_rgb, goal_rgb = random_colours(obs_rgb, goal_rgb, generator)
+        pick_rc, place_rc = self.grid.to_pixel(action[:, 0:2]), self.grid.to_pixel(action[:, 3:5])
+        out = self(obs_rgb, goal_rgb, end_effector, pick_rc=pick_rc)
+        map_loss, info = self.loss(out, pick_rc, place_rc)
+        return out, action, pick_rc, place_rc, map_loss, info
+
     def loss(self, out: MapOutput, pick_rc: torch.Tensor, place_rc: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """Cross-entropy of both maps against the demonstrated pixels, and the argmax errors (cm)."""
         size = self.cfg.image_size

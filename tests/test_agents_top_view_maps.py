@@ -141,7 +141,8 @@ def test_heads_registry_lists_both_and_refuses_others():
 def test_head_overfits_a_few_samples_to_their_actions(head):
     torch.manual_seed(0)
     prev, cur, action = moved_squares(4)
-    policy = LowLevelPolicy(config(head))
+    # the exact actions: no augmentation (a mirrored bar turned by +90 degrees looks turned by -90)
+    policy = LowLevelPolicy(config(head, flip_augment=False, reverse_augment=False, colour_augment=False))
     policy.normalizer.fit(action)
     fit(policy, prev, cur, action, steps=150, batch=4)
     got = policy.act(prev, cur, torch.zeros(4, dtype=torch.long), generator=torch.Generator().manual_seed(0))

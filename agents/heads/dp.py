@@ -27,7 +27,7 @@ from agents.config import LowLevelConfig
 from agents.heads import HEADS
 from agents.low_level_encoders import VectorFeature, check_end_effector, mlp
 from agents.normalizer import ActionNormalizer
-from agents.top_view_maps import TopViewMaps, random_colours, random_flips, random_reversals, refined_argmax, sample_features
+from agents.top_view_maps import TopViewMaps, refined_argmax, sample_features
 
 PICK, PLACE = slice(0, 2), slice(3, 5)
 
@@ -136,18 +136,8 @@ class MapDP(nn.Module):
         return denoise
 
     def loss(self, obs_rgb, goal_rgb, end_effector, action, normalizer: ActionNormalizer, generator=None):
-        action = action.float()
-        grid = self.maps.grid
-        if self.training and self.cfg.flip_augment:
-            obs_rgb, goal_rgb, action = random_flips(obs_rgb, goal_rgb, action, grid, generator)
-        if self.training and self.cfg.reverse_augment:
-            obs_rgb, goal_rgb, action = random_reversals(obs_rgb, goal_rgb, action, end_effector, generator)
-        if self.training and self.cfg.colour_augment:
-            obs_rgb, goal_rgb = random_colours(obs_rgb, goal_rgb, generator)
         end_effector = check_end_effector(end_effector.to(obs_rgb.device), obs_rgb.shape[0], self.cfg.num_end_effectors)
-        pick_rc, place_rc = grid.to_pixel(action[:, PICK]), grid.to_pixel(action[:, PLACE])
-        out = self.maps(obs_rgb, goal_rgb, end_effector, pick_rc=pick_rc)
-        map_loss, info = self.maps.loss(out, pick_rc, place_rc)
+        out, action, _, _, map_loss, info = self.maps.training_forward(obs_rgb, goal_rgb, end_effector, action, generator)
         # the condition of acting: the maps' own picks and places (the place map was given the
         # demonstrated pick, as when acting it is given its own)
         out.pick_rc = refined_argmax(out.pick_logits)

@@ -21,9 +21,8 @@ from agents.config import LowLevelConfig
 from agents.heads import HEADS
 from agents.low_level_encoders import VectorFeature, mlp
 from agents.normalizer import ActionNormalizer
-from agents.top_view_maps import TopViewMaps, random_colours, random_flips, random_reversals, refined_argmax, sample_features
+from agents.top_view_maps import TopViewMaps, refined_argmax, sample_features
 
-PICK, PLACE = slice(0, 2), slice(3, 5)  # action = (pose0 x, y, yaw, pose1 x, y, yaw)
 
 
 def wrap_angle(a: torch.Tensor) -> torch.Tensor:
@@ -82,17 +81,8 @@ class MapGCBC(nn.Module):
         return self.grasp_yaw(at[:, 0]), self.turn_yaw(at.flatten(1))
 
     def loss(self, obs_rgb, goal_rgb, end_effector, action, normalizer: ActionNormalizer = None, generator=None):
-        action = action.float()
-        grid = self.maps.grid
-        if self.training and self.cfg.flip_augment:
-            obs_rgb, goal_rgb, action = random_flips(obs_rgb, goal_rgb, action, grid, generator)
-        if self.training and self.cfg.reverse_augment:
-            obs_rgb, goal_rgb, action = random_reversals(obs_rgb, goal_rgb, action, end_effector, generator)
-        if self.training and self.cfg.colour_augment:
-            obs_rgb, goal_rgb = random_colours(obs_rgb, goal_rgb, generator)
-        pick_rc, place_rc = grid.to_pixel(action[:, PICK]), grid.to_pixel(action[:, PLACE])
-        out = self.maps(obs_rgb, goal_rgb, end_effector, pick_rc=pick_rc)
-        map_loss, info = self.maps.loss(out, pick_rc, place_rc)
+        out, action, pick_rc, place_rc, map_loss, info = self.maps.training_forward(obs_rgb, goal_rgb, end_effector,
+                                                                                     action, generator)
         grasp_logits, turn_logits = self._yaw_logits(out.features, pick_rc, place_rc)
         yaw0, yaw1 = action[:, 2], action[:, 5]
         grasp_target = self.grasp_bins.index(yaw0)
