@@ -258,7 +258,7 @@ def aggregate(records: Sequence[Mapping[str, Any]], groups: Mapping[str, str] | 
             row.update(pooled, success=float(v.mean()), std=std, se=std, std_over="runs",
                        per_run={k: rates[k] for k in sorted(rates)})
         secs = [r["seconds"] for r in recs if r.get("seconds") is not None]
-        done = [r for r in recs if r.get("primitives")]
+        done = [r for r in recs if r.get("primitives") and r.get("executed") is not None]
         row.update(mean_primitives=_mean(r.get("primitives") for r in recs),
                    # the share of the primitives tried that the motion planner executed (reachable, grasped)
                    executed=sum(r["executed"] for r in done) / sum(r["primitives"] for r in done) if done

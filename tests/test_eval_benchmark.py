@@ -55,6 +55,14 @@ def test_aggregate_one_policy_is_over_episodes():
     assert row["mean_primitives"] == pytest.approx(4.5)  # 0..9, the errored episode left out
     assert row["episodes_per_min_per_worker"] == pytest.approx(60 / (33 / 11))
     assert row["errors"] == 1 and row["mean_horizon"] == 2
+    assert row["executed"] == 1.0
+
+
+def test_aggregate_executed_share_is_over_primitives():
+    records = [{**rec("p", True, primitives=4), "executed": 3}, {**rec("p", False, primitives=2, seed=1), "executed": 0},
+               rec("p", False, primitives=None, seed=2, error="boom")]
+    (row,) = cc.aggregate(records)
+    assert row["executed"] == pytest.approx(3 / 6)
 
 
 def test_aggregate_several_runs_is_std_over_runs():
