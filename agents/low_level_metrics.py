@@ -18,9 +18,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from cotd_maniskill.dataset import collate
+from cotd_maniskill.dataset import END_EFFECTORS, collate
 
-SPATULA = 1  # end effector id of pushes
+SPATULA = END_EFFECTORS["spatula"]  # the end effector of pushes
 
 
 @torch.no_grad()

@@ -338,3 +338,22 @@ def test_bf16_on_a_cpu_without_native_bf16_is_warned_about(monkeypatch, capsys, 
     for precision in ("bf16", "no"):
         warn_if_bf16_is_emulated(SimpleNamespace(device=torch.device("cpu"), mixed_precision=precision))
     assert ("emulated" in capsys.readouterr().err) == (not native)
+
+
+def test_low_level_errors_and_their_benchmark_table(dataset, demos, tmp_path, capsys):
+    """`agents.low_level_metrics` on the (sweep) demonstrations: one error per sample, pushes
+    have no turn; `python -m agents.bench low-level` prints the table from a saved policy."""
+    from agents import bench
+    from agents.low_level_metrics import primitive_errors, summarize
+
+    policy = make_policy(dataset)
+    errors = primitive_errors(policy.low_level, dataset)
+    assert all(len(v) == len(dataset) for v in errors.values())
+    assert errors["is_push"].all() and np.isnan(errors["turn_deg"]).all()
+    summary = summarize(errors)
+    assert summary["samples"] == len(dataset) and 0 <= summary["both_within_2cm"] <= summary["pick_within_2cm"] <= 1
+    policy.save_pretrained(tmp_path / "policy")
+    results = bench.main(["low-level", "--run", str(tmp_path), "--data", str(demos)])
+    assert list(results) == ["SweepWithoutExceeding-v1"]
+    assert results["SweepWithoutExceeding-v1"]["pick_median_cm"] == pytest.approx(summary["pick_median_cm"])
+    assert "gcbc on top-view-maps" in capsys.readouterr().out
