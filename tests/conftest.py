@@ -47,3 +47,21 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def make_task():
+    """A factory of task envs (`tasks.oracle.make_task_env(task, **kwargs)`), all closed at the
+    end of the module."""
+    from tasks.oracle import make_task_env
+
+    envs = []
+
+    def make(task: str, **kwargs):
+        env = make_task_env(task, **kwargs)
+        envs.append(env)
+        return env
+
+    yield make
+    for env in envs:
+        env.close()

@@ -19,7 +19,6 @@ from cotd_maniskill.assets.shapes import ALL_SHAPES
 from cotd_maniskill.workspace import WORKSPACE
 from tasks import TASKS
 from tasks.geometry import yaw_error
-from tasks.oracle import make_task_env
 from tasks.pick_in_order_then_restore.env import (
     CELL_GAP,
     POSITION_TOLERANCE,
@@ -34,31 +33,23 @@ TASK = "PickInOrderThenRestore-v1"
 
 
 @pytest.fixture(scope="module")
-def env():
-    e = make_task_env(TASK, level="train", camera_size=128)  # small objects: ~3 px at 64 px
-    yield e
-    e.close()
+def env(make_task):
+    return make_task(TASK, level="train", camera_size=128)  # small objects: ~3 px at 64 px
 
 
 @pytest.fixture(scope="module")
-def env_l3():
-    e = make_task_env(TASK, level="L3", camera_size=32)
-    yield e
-    e.close()
+def env_l3(make_task):
+    return make_task(TASK, level="L3", camera_size=32)
 
 
 @pytest.fixture(scope="module")
-def env_l2():
-    e = make_task_env(TASK, level="L2", camera_size=32)
-    yield e
-    e.close()
+def env_l2(make_task):
+    return make_task(TASK, level="L2", camera_size=32)
 
 
 @pytest.fixture(scope="module")
-def env_big():
-    e = make_task_env(TASK, level="train", size=PickInOrderThenRestoreEnv.max_size_that_fits(), camera_size=32)
-    yield e
-    e.close()
+def env_big(make_task):
+    return make_task(TASK, level="train", size=PickInOrderThenRestoreEnv.max_size_that_fits(), camera_size=32)
 
 
 # ------------------------------------------------------------------ helpers

@@ -27,17 +27,13 @@ TASK = "RearrangeThenRestore-v1"
 # fixtures and helpers
 # --------------------------------------------------------------------------------------------- #
 @pytest.fixture(scope="module")
-def env():
-    e = make_task_env(TASK, level="train", camera_size=32)
-    yield e
-    e.close()
+def env(make_task):
+    return make_task(TASK, level="train", camera_size=32)
 
 
 @pytest.fixture(scope="module")
-def env_l3():
-    e = make_task_env(TASK, level="L3", camera_size=32)
-    yield e
-    e.close()
+def env_l3(make_task):
+    return make_task(TASK, level="L3", camera_size=32)
 
 
 def find_seed(env, pred, start=0, limit=80):

@@ -34,17 +34,13 @@ TASK = SweepWithoutExceeding.TASK_ID
 # fixtures and helpers
 # --------------------------------------------------------------------------------------------- #
 @pytest.fixture(scope="module")
-def env():
-    e = make_task_env(TASK, level="train", camera_size=128)
-    yield e
-    e.close()
+def env(make_task):
+    return make_task(TASK, level="train", camera_size=128)
 
 
 @pytest.fixture(scope="module")
-def env_l3():
-    e = make_task_env(TASK, level="L3", camera_size=128)
-    yield e
-    e.close()
+def env_l3(make_task):
+    return make_task(TASK, level="L3", camera_size=128)
 
 
 def find_seed(env, cond, start=0, tries=60):
