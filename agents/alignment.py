@@ -6,8 +6,9 @@ done / progress head on z_align, so that a closed loop knows when the chain is f
   prompt_mask) -> z_align (B, D)`;
 - `MaskDecoder(z_align) -> logits (B, V, H, W)` of the residual mask to the next keyframe;
 - `ProgressHead(z_align) -> (done_logit (B,), progress (B,) in [0, 1])`;
-- `AlignmentModel`: encoder + S + both heads; `forward(batch) -> (loss, info)` is the
-  pre-training step on `cotd_maniskill.dataset.KeyframeDataset` batches. Its info has two
+- `AlignmentModel`: encoder + S + both heads (+ the grounding module of `agents.grounding` when
+  `grounding.enabled`); `forward(batch) -> (loss, info)` is the pre-training step on
+  `cotd_maniskill.dataset.KeyframeDataset` batches. Its info has two
   checks that the stage learns from the scene: `mask_loss_blind` (the loss of the best map
   that ignores z_align, on this batch: `mask_loss` must fall below it) and `z_spread` (the std
   of z_align across the batch over its RMS: near 0, z_align is the same for every sample).
@@ -29,6 +30,7 @@ from safetensors.torch import load_model, save_model
 from agents.config import (PART_CONFIGS, AlignmentConfig, ConfigBase, MaskDecoderConfig, ProgressHeadConfig,
                            check_embed_dims)
 from agents.encoder import MultimodalEncoder
+from agents.grounding import GroundingNet, grounding_targets, prompt_slots
 from agents.layers import CrossAttentionBlock, SelfAttentionBlock, concat_packed, last_token, pack, mlp
 from cotd_maniskill.residual import RESIDUAL_THRESHOLD, residual_mask
 
@@ -179,10 +181,12 @@ class AlignmentModel(nn.Module):
     the prompt and the observation encoders, and T5 ties its embeddings, so the state dict has
     tensors that share memory) and tokenizer/ (the prompt tokenizer)."""
 
-    PARTS = ("object_encoder", "prompt_encoder", "observation", "alignment", "mask_decoder", "progress_head")
+    PARTS = ("object_encoder", "prompt_encoder", "observation", "alignment", "mask_decoder", "progress_head",
+             "grounding")
 
     def __init__(self, cfgs: dict[str, ConfigBase]):
         super().__init__()
+        cfgs = {"grounding": PART_CONFIGS["grounding"](), **cfgs}  # configs saved before it: disabled
         missing = [p for p in self.PARTS if p not in cfgs]
         if missing:
             raise ValueError(f"AlignmentModel needs configs of {missing}")
@@ -192,6 +196,7 @@ class AlignmentModel(nn.Module):
         self.alignment = SemanticAlignment(cfgs["alignment"])
         self.mask_decoder = MaskDecoder(cfgs["mask_decoder"])
         self.progress_head = ProgressHead(cfgs["progress_head"])
+        self.grounding = GroundingNet(cfgs["grounding"]) if cfgs["grounding"].enabled else None
 
     def align(self, x0, seg0, x, seg, end_effector, prompts, object_ids=None):
         """z_align (B, D) of S(x_0, x, P) and the prompt tokens (B, L, D) with their mask."""
@@ -233,14 +238,34 @@ class AlignmentModel(nn.Module):
         done_logit, progress = self.progress_head(z)
         progress_loss = self.progress_head.loss(done_logit, progress, done_target, progress_target)
         loss = mask_loss + self.progress_head.cfg.loss_weight * progress_loss
+        grounding_info = {}
+        if self.grounding is not None:
+            grounding_loss, grounding_info = self.grounding_loss(batch, t)
+            loss = loss + grounding_loss
         with torch.no_grad():
             blind = self.mask_decoder.blind_loss(mask_target).item()
             spread = (z.std(0).mean() / z.pow(2).mean().sqrt().clamp_min(1e-12)).item()
         info = {"loss": loss.item(), "mask_loss": mask_loss.item(), "mask_loss_blind": blind,
                 "progress_loss": progress_loss.item(),
                 "done_acc": ((done_logit > 0) == done_target).float().mean().item(), "z_spread": spread,
-                "batch": 2 * b}
+                "batch": 2 * b, **{f"grounding_{k}": v for k, v in grounding_info.items()}}
         return loss, info
+
+    def grounding_loss(self, batch: dict, t: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        """The grounding module's loss on both streams of the step: (x_{i-1}, i-1 subgoals drawn)
+        -> what moves from x_{i-1} to x_i, not done; (x_i, i drawn) -> what moves from x_i to
+        x_{i+1}, done at the last step (no map target there)."""
+        g = self.grounding
+        v = g.cfg.top_view_index
+        slots = prompt_slots(list(batch["prompt"]), g.cfg, t["x0"].device)
+        objects = list(batch["objects"]) * 2
+        source, destination, valid = grounding_targets(
+            torch.cat([t["seg_prev"][:, v], t["seg_cur"][:, v]]), torch.cat([t["seg_cur"][:, v], t["seg_next"][:, v]]),
+            objects, g.cfg.min_changed_pixels)
+        valid &= torch.cat([torch.ones_like(t["is_last"]), ~t["is_last"]])
+        subgoals = torch.cat([t["step"] - 1, t["step"]])
+        out = g(t["x0"], torch.cat([t["x_prev"], t["x_cur"]]), subgoals, slots)
+        return g.loss(out, source, destination, valid, torch.cat([torch.zeros_like(t["is_last"]), t["is_last"]]))
 
     def save_pretrained(self, path: str | os.PathLike) -> Path:
         path = Path(path)

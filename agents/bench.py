@@ -21,6 +21,13 @@ demonstrated one (median degrees; pick-and-place only), per task (`agents.low_le
 Closed-loop success and the share of primitives executed are `python -m eval.benchmark
 --policy oracle-subgoal`'s.
 
+    python -m agents.bench grounding --run runs/reasoning --data data/reasoning-L1
+
+`grounding`: the run's grounding module (`agents.grounding`) on held-out demonstrations, per task:
+the share of samples whose most likely source / destination pixel lies on the object that moved
+(before / after), against a pixel drawn at random (the target's area share), and the accuracy
+of its done signal.
+
 Sampler latency and the quality of the generated subgoals are measured by
 `python -m eval.subgoal_quality`.
 """
@@ -137,10 +144,54 @@ def print_low_level_table(run: Path, cfg_low_level: dict[str, Any], results: dic
           "within 1 / 2 cm; turn: median |(yaw1 - yaw0) - demonstrated|, pick-and-place only.")
 
 
+# ---------------------------------------------------------------------------------- grounding
+def bench_grounding(run: Path, data: list[str], samples: int | None, threads: int) -> dict[str, dict[str, float]]:
+    """{task: {samples, source_hit, destination_hit, *_chance, done_acc}} of the run's grounding
+    module on the held-out demonstrations `data` (both streams of each sample, as in training)."""
+    import torch
+    from torch.utils.data import DataLoader, Subset
+
+    from agents.policy import CoTDiffusionPolicy
+    from cotd_maniskill.dataset import KeyframeDataset, collate
+
+    torch.set_num_threads(threads)
+    policy = CoTDiffusionPolicy.from_pretrained(trained_policy_dir(run)).eval()
+    if policy.alignment.grounding is None:
+        raise SystemExit(f"{run}: its policy has no grounding module (grounding.enabled=false)")
+    keys = ("x0", "x_prev", "x_cur", "seg_prev", "seg_cur", "seg_next", "step", "is_last")
+    out = {}
+    for path in data:
+        dataset = KeyframeDataset(path)
+        task = ",".join(sorted(dataset.seeds()))
+        n = len(dataset) if samples is None else min(samples, len(dataset))
+        sums: dict[str, float] = {}
+        counted = 0
+        with torch.no_grad():
+            for batch in DataLoader(Subset(dataset, range(n)), batch_size=16, collate_fn=collate):
+                _, info = policy.alignment.grounding_loss(batch, {k: batch[k] for k in keys})
+                size = len(batch["index"])
+                for key, value in info.items():
+                    sums[key] = sums.get(key, 0.0) + value * size
+                counted += size
+        out[task] = {"samples": n, **{k: v / counted for k, v in sums.items()}}
+    return out
+
+
+def print_grounding_table(run: Path, results: dict[str, dict[str, float]]) -> None:
+    print(f"grounding module of {run}, held-out samples (both streams of each)")
+    print(f"{'task':28s} {'samples':>7s} {'source':>7s} {'dest':>7s} {'chance':>7s} {'done acc':>8s}")
+    for task, r in results.items():
+        print(f"{task:28s} {r['samples']:7d} {100 * r.get('source_hit', float('nan')):6.0f}% "
+              f"{100 * r.get('destination_hit', float('nan')):6.0f}% {100 * r.get('source_chance', float('nan')):6.1f}% "
+              f"{100 * r['done_acc']:7.0f}%")
+    print("source / dest: share of samples whose most likely pixel is on the moved object before / after; "
+          "chance: a random pixel's; done acc: the done signal's accuracy.")
+
+
 # ---------------------------------------------------------------------------------- CLI
 def main(argv=None) -> dict[str, Any]:
     """`train`: the rows of each --mixed-precision setting, {setting: [one row per stage]};
-    `low-level`: {task: summary}."""
+    `low-level` and `grounding`: {task: summary}."""
     parser = argparse.ArgumentParser(prog="python -m agents.bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="what", required=True)
@@ -161,7 +212,16 @@ def main(argv=None) -> dict[str, Any]:
     ll.add_argument("--data", required=True, nargs="+", help="held-out demonstrations, one directory per task")
     ll.add_argument("--samples", type=int, default=None, help="at most this many samples per task (default: all)")
     ll.add_argument("--threads", type=int, default=1, help="torch threads")
+    gr = sub.add_parser("grounding", help="held-out hit rates of a run's grounding module")
+    gr.add_argument("--run", required=True, type=Path, help="a training run (RUN or RUN/policy)")
+    gr.add_argument("--data", required=True, nargs="+", help="held-out demonstrations, one directory per task")
+    gr.add_argument("--samples", type=int, default=None, help="at most this many samples per task (default: all)")
+    gr.add_argument("--threads", type=int, default=1, help="torch threads")
     args = parser.parse_args(argv)
+    if args.what == "grounding":
+        results = bench_grounding(args.run, args.data, args.samples, args.threads)
+        print_grounding_table(args.run, results)
+        return results
     if args.what == "low-level":
         results = bench_low_level(args.run, args.data, args.samples, args.threads)
         cfg = json.loads((trained_policy_dir(args.run) / "config.json").read_text())

@@ -27,11 +27,16 @@ The CPU presets depart from the paper where its choices do not learn at CPU scal
 keeps them all): the planner diffuses the change x_i - x_(i-1) (`planner.target="residual"`)
 and predicts x_0 (`planner.prediction_type="sample"`); cpu-small's planner also starts its last
 convolution at zero (`zero_init_output`), weighs the changed pixels (`change_weight=100`) and
-trains at lr 1e-3, batch 8; the low-level heads read dense maps over the top view
-(`low_level.encoder="top-view-maps"`); cpu-small's object encoder adds Fourier features of the
-bounding boxes (`object_encoder.bbox_fourier_bands=6`). Measured:
+trains at lr 1e-3, batch 8, its change weight falling from 100 to 2 over the stage
+(`change_weight_end`); the low-level heads read dense maps over the top view
+(`low_level.encoder="top-view-maps"`); a grounding module gives the planner maps of what moves
+next and where (`grounding.enabled`, `planner.grounding_maps`) and the closed loop its done
+signal (`inference.done_from="grounding"`); cpu-small's object encoder adds Fourier features of
+the bounding boxes (`object_encoder.bbox_fourier_bands=6`) and samples with DPM-Solver++ in 5
+steps. Measured:
 docs/results.md#the-cpu-presets-departures-from-the-paper and
-docs/results.md#the-planners-change-weight-and-zero-initialised-output.
+docs/results.md#the-planners-change-weight-and-zero-initialised-output and
+docs/results.md#grounding-maps.
 
     cfg = CoTDiffusionConfig.from_preset("cpu-tiny", **{"planner.guidance_scale": 3.0},
                                          low_level={"head": "dp"})
@@ -406,6 +411,51 @@ class ProgressHeadConfig(ConfigBase):
             self._fail("loss_weight", f"must be >= 0, got {self.loss_weight!r}")
 
 
+@dataclass
+class GroundingConfig(ConfigBase):
+    """The grounding maps (`agents.grounding`; a departure from the paper, off in the `paper`
+    preset): a fully convolutional network over the top views of x_0 and x_{i-1}, the prompt's
+    images matched against them (cosine similarity of learnt per-pixel features, as a template)
+    and a context of the prompt's words and the number of subgoals drawn so far, that gives
+    two maps over the top view: where the object that moves next is (source) and where it
+    goes (destination), and whether the chain is done. Trained in the alignment stage from what
+    the demonstrations know (the segmentation of the objects that moved); the planner reads
+    the two maps as input channels (`planner.grounding_maps`), the closed loop its done logit
+    (`inference.done_from="grounding"`). `feature_channels`: the template-matching features'
+    U-Net; `channels`: the maps' U-Net; `max_assets`: prompt images read (in reading order);
+    `max_steps`: subgoal counts told apart (more are clipped); `text_buckets`: hashed word
+    buckets of the prompt's bag of words. Measured: docs/results.md#grounding-maps."""
+
+    part: ClassVar[str] = "grounding"
+    enabled: bool = False
+    image_size: int = 128
+    top_view_index: int = 1
+    feature_channels: tuple[int, ...] = (16, 32)
+    channels: tuple[int, ...] = (32, 64, 128)
+    context_dim: int = 32
+    max_assets: int = 8
+    max_steps: int = 16
+    text_buckets: int = 256
+    map_loss_weight: float = 1.0
+    done_loss_weight: float = 1.0
+    min_changed_pixels: int = 2
+
+    def validate(self):
+        self._positive("image_size", "context_dim", "max_assets", "max_steps", "text_buckets", "min_changed_pixels")
+        for name in ("feature_channels", "channels"):
+            value = getattr(self, name)
+            if not value or not all(c > 0 for c in value):
+                self._fail(name, f"must be positive ints, got {value!r}")
+        if self.image_size % 2 ** (len(self.channels) - 1):
+            self._fail("channels", f"{len(self.channels)} levels need image_size divisible by "
+                                   f"{2 ** (len(self.channels) - 1)}, got {self.image_size}")
+        if self.top_view_index < 0:
+            self._fail("top_view_index", f"must be >= 0, got {self.top_view_index}")
+        for name in ("map_loss_weight", "done_loss_weight"):
+            if getattr(self, name) < 0:
+                self._fail(name, f"must be >= 0, got {getattr(self, name)!r}")
+
+
 PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")
 PLANNER_TARGETS = ("image", "residual")
 BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
@@ -435,7 +485,13 @@ class PlannerConfig(ConfigBase):
     starts the UNet's last convolution at zero, so that an untrained residual planner is exactly
     "copy x_{i-1}" and training spends itself on the pixels that change. Measured:
     docs/results.md#the-planners-change-weight-and-zero-initialised-output and the sweep run,
-    docs/results.md#visual-constraints-sweep-at-l1."""
+    docs/results.md#visual-constraints-sweep-at-l1.
+    `change_weight_end` (None: w stays) makes w fall geometrically from `change_weight` at the
+    planner's first step to `change_weight_end` at its last (`optim.total_steps`): the "large w
+    first, then lower it" recipe in one run.
+    `grounding_maps` feeds the grounding module's source and destination maps (`agents.grounding`)
+    to the UNet as two more input channels beside the image condition (never dropped for
+    classifier-free guidance, like the image); it needs `grounding.enabled`."""
 
     part: ClassVar[str] = "planner"
     num_views: int = 2
@@ -452,7 +508,9 @@ class PlannerConfig(ConfigBase):
     prediction_type: str = "epsilon"
     target: str = "image"
     change_weight: float = 0.0
+    change_weight_end: float | None = None
     zero_init_output: bool = False
+    grounding_maps: bool = False
     p_uncond: float = 0.1
     guidance_scale: float = 2.0
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -481,6 +539,9 @@ class PlannerConfig(ConfigBase):
         self._one_of("target", PLANNER_TARGETS)
         if not self.change_weight >= 0:
             self._fail("change_weight", f"must be >= 0, got {self.change_weight!r}")
+        if self.change_weight_end is not None and not (self.change_weight_end > 0 and self.change_weight > 0):
+            self._fail("change_weight_end", f"a schedule needs change_weight and change_weight_end > 0, got "
+                                            f"{self.change_weight!r} -> {self.change_weight_end!r}")
         self._fraction("p_uncond")
         if self.guidance_scale < 1:
             self._fail("guidance_scale", f"must be >= 1, got {self.guidance_scale!r}")
@@ -637,6 +698,9 @@ class DataConfig(ConfigBase):
             self._fail("residual_threshold", f"must be >= 0, got {self.residual_threshold!r}")
 
 
+DONE_SOURCES = ("progress_head", "grounding")
+
+
 @dataclass
 class InferenceConfig(ConfigBase):
     """The closed loop of `CoTDiffusionPolicy.act`: the planner's sampler (a name registered in
@@ -645,7 +709,10 @@ class InferenceConfig(ConfigBase):
     when the progress head's done probability reaches `done_threshold` (not before `min_subgoals`
     subgoals were drawn: a chain has at least one step, and in the "... then restore" tasks the
     first scene equals the last, x_0 = x_K, so done is ambiguous there), or after `max_subgoals`
-    subgoals (None: no limit). `seed` seeds the sampling noise at every `reset`."""
+    subgoals (None: no limit). `done_from` says which head gives the done probability: the
+    progress head on z_align (the paper) or the grounding module, which also knows how many
+    subgoals were drawn (`agents.grounding`; needs `grounding.enabled`). `seed` seeds the sampling
+    noise at every `reset`."""
 
     part: ClassVar[str] = "inference"
     sampler: str = "ddim"
@@ -654,10 +721,12 @@ class InferenceConfig(ConfigBase):
     done_threshold: float = 0.5
     min_subgoals: int = 1
     max_subgoals: int | None = None
+    done_from: str = "progress_head"
     seed: int = 0
 
     def validate(self):
         self._one_of("sampler", SAMPLERS)
+        self._one_of("done_from", DONE_SOURCES)
         self._positive("sampling_steps")
         if not 0.0 < self.done_threshold <= 1.0:
             self._fail("done_threshold", f"must be in (0, 1], got {self.done_threshold!r}")
@@ -673,7 +742,7 @@ class InferenceConfig(ConfigBase):
 PART_CONFIGS: dict[str, type[ConfigBase]] = {
     cls.part: cls
     for cls in (ObjectEncoderConfig, PromptEncoderConfig, ObservationConfig, AlignmentConfig, MaskDecoderConfig,
-                ProgressHeadConfig)
+                ProgressHeadConfig, GroundingConfig)
 }
 #: Every part of `CoTDiffusionConfig`.
 CONFIG_CLASSES: dict[str, type[ConfigBase]] = {
@@ -684,8 +753,10 @@ CONFIG_CLASSES: dict[str, type[ConfigBase]] = {
 #: (`CoTDiffusionConfig` checks them, `for_data` sets image_size and num_views from the data, and
 #: a preset states each once through `_shared`). `num_views` must also equal `len(data.views)`.
 SHARED_FIELDS: dict[str, tuple[str, ...]] = {
-    "embed_dim": tuple(f"{p}.embed_dim" for p in (*PART_CONFIGS, "planner")),
-    "image_size": ("data.image_size", "planner.image_size", "low_level.image_size", "mask_decoder.image_size"),
+    "embed_dim": tuple(f"{p}.embed_dim" for p in (*PART_CONFIGS, "planner")
+                       if "embed_dim" in {f.name for f in fields(CONFIG_CLASSES[p])}),
+    "image_size": ("data.image_size", "planner.image_size", "low_level.image_size", "mask_decoder.image_size",
+                   "grounding.image_size"),
     "num_views": ("object_encoder.num_views", "mask_decoder.num_views", "planner.num_views", "low_level.num_views"),
     "num_end_effectors": ("observation.num_end_effectors", "low_level.num_end_effectors"),
 }
@@ -728,10 +799,11 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
                       "optim": dict(lr=1e-3, warmup_steps=10, total_steps=200, batch_size=8)},
         "mask_decoder": {"channels": 32, "min_channels": 8},
         "progress_head": {"hidden": 32},
+        "grounding": {"enabled": True, "feature_channels": (8, 16), "channels": (16, 32), "context_dim": 16},
         "planner": dict(
             block_out_channels=(16, 32), attention_levels=(False, True),
             layers_per_block=1, cross_attention_dim=32, attention_heads=2, norm_num_groups=8,
-            prediction_type="sample", target="residual",
+            prediction_type="sample", target="residual", grounding_maps=True,
             optim=dict(lr=1e-3, warmup_steps=10, total_steps=200, batch_size=8),
         ),
         "low_level": dict(
@@ -741,7 +813,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             dp_inference_steps=8, dp_prediction_type="sample",
             optim=dict(lr=1e-3, warmup_steps=5, total_steps=200, batch_size=8),
         ),
-        "inference": {"sampling_steps": 8},
+        "inference": {"sampling_steps": 8, "done_from": "grounding"},
     }),
     "cpu-small": _merge(_shared(embed_dim=128, image_size=64), {
         "object_encoder": {"crop_size": 32, "patch_size": 8, "vit_width": 128, "vit_layers": 2, "vit_heads": 4,
@@ -750,13 +822,15 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
                            "adapter_hidden": 128, "max_vocab_size": 1000},
         "observation": {"hidden": 128},
         "alignment": {"fusion_layers": 2, "fusion_heads": 4, "cross_layers": 2, "cross_heads": 4, "mlp_ratio": 2.0,
-                      "optim": dict(lr=3e-4, warmup_steps=200, total_steps=10_000, batch_size=16)},
+                      "optim": dict(lr=1e-3, warmup_steps=50, total_steps=10_000, batch_size=16)},
         "mask_decoder": {"channels": 128, "min_channels": 16},
         "progress_head": {"hidden": 128},
+        "grounding": {"enabled": True, "feature_channels": (8, 16), "channels": (16, 32, 64)},
         "planner": dict(
             block_out_channels=(32, 64, 128), attention_levels=(False, False, True),
             layers_per_block=1, cross_attention_dim=128, attention_heads=4, norm_num_groups=16,
             prediction_type="sample", target="residual", zero_init_output=True, change_weight=100.0,
+            change_weight_end=2.0, grounding_maps=True,
             optim=dict(lr=1e-3, warmup_steps=50, total_steps=20_000, batch_size=8),
         ),
         "low_level": dict(
@@ -765,7 +839,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             mlp_hidden=256, dp_hidden=256, dp_layers=4, dp_prediction_type="sample",
             optim=dict(lr=1e-3, warmup_steps=50, total_steps=50_000, batch_size=16),
         ),
-        "inference": {"sampling_steps": 20},
+        "inference": {"sampler": "dpm++", "sampling_steps": 5, "done_from": "grounding"},
     }),
     # The dataclass defaults are the paper's values. Note: §C.2's counts at width 768 (2 fusion
     # modules x 3 blocks, 2 cross-attention modules x 3 blocks) give a ~99M-parameter alignment
@@ -832,6 +906,7 @@ class CoTDiffusionConfig(ConfigBase):
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
     mask_decoder: MaskDecoderConfig = field(default_factory=MaskDecoderConfig)
     progress_head: ProgressHeadConfig = field(default_factory=ProgressHeadConfig)
+    grounding: GroundingConfig = field(default_factory=GroundingConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     low_level: LowLevelConfig = field(default_factory=LowLevelConfig)
     inference: InferenceConfig = field(default_factory=InferenceConfig)
@@ -844,7 +919,8 @@ class CoTDiffusionConfig(ConfigBase):
             self._one_of("preset", sorted(PRESETS))
         problems = []
         for what, paths in self.AGREEMENT.items():
-            values = {p: self.get(p) for p in paths}
+            # a disabled grounding module is not built (and configs saved before it have none)
+            values = {p: self.get(p) for p in paths if self.grounding.enabled or not p.startswith("grounding.")}
             if what == "num_views":
                 values = {"len(data.views)": len(self.data.views), **values}
             if len(set(values.values())) > 1:
@@ -854,6 +930,15 @@ class CoTDiffusionConfig(ConfigBase):
                                               or self.data.views[ll.top_view_index] != "top"):
             problems.append(f"low_level.top_view_index={ll.top_view_index} must name the 'top' view of "
                             f"data.views={list(self.data.views)} (low_level.encoder=top-view-maps)")
+        g = self.grounding
+        if g.enabled and (g.top_view_index >= len(self.data.views) or self.data.views[g.top_view_index] != "top"):
+            problems.append(f"grounding.top_view_index={g.top_view_index} must name the 'top' view of "
+                            f"data.views={list(self.data.views)}")
+        if not g.enabled:
+            if self.planner.grounding_maps:
+                problems.append("planner.grounding_maps=true needs grounding.enabled=true")
+            if self.inference.done_from == "grounding":
+                problems.append("inference.done_from='grounding' needs grounding.enabled=true")
         if problems:
             raise ValueError("CoTDiffusionConfig: the parts disagree: " + "; ".join(problems))
 
@@ -895,6 +980,7 @@ class CoTDiffusionConfig(ConfigBase):
         changes.update({p: len(views) for p in self.AGREEMENT["num_views"]})
         if "top" in views:
             changes["low_level.top_view_index"] = views.index("top")
+            changes["grounding.top_view_index"] = views.index("top")
         return self.with_overrides(**{p: v for p, v in changes.items() if p not in keep})
 
 

@@ -123,15 +123,24 @@ def planner_condition(prompt_tokens: torch.Tensor, prompt_mask: torch.Tensor, z_
     return tokens, mask
 
 
-def forward_backward_batch(x_prev, x_cur, cond_tokens, cond_mask) -> dict:
+def forward_backward_batch(x_prev, x_cur, cond_tokens, cond_mask, spatial: torch.Tensor | None = None) -> dict:
     """Keyword arguments of `VisualPlanner.forward` for both generation directions of a batch of
     pairs (x_{i-1}, x_i): forward x_{i-1} -> x_i (direction 0) and backward x_i -> x_{i-1}
-    (direction 1), both conditioned on the same z_align^i and P."""
+    (direction 1), both conditioned on the same z_align^i and P. `spatial`: the forward
+    direction's grounding maps (B, 2, H, W) = (source, destination); backward, the two swap
+    (what moves from x_i back to x_{i-1} is where the forward step put it)."""
     b = x_prev.shape[0]
     direction = torch.cat([torch.zeros(b, dtype=torch.long), torch.ones(b, dtype=torch.long)]).to(x_prev.device)
-    return dict(x_cond=torch.cat([x_prev, x_cur]), x_target=torch.cat([x_cur, x_prev]),
-                cond_tokens=torch.cat([cond_tokens, cond_tokens]), cond_mask=torch.cat([cond_mask, cond_mask]),
-                direction=direction)
+    out = dict(x_cond=torch.cat([x_prev, x_cur]), x_target=torch.cat([x_cur, x_prev]),
+               cond_tokens=torch.cat([cond_tokens, cond_tokens]), cond_mask=torch.cat([cond_mask, cond_mask]),
+               direction=direction)
+    if spatial is not None:
+        out["spatial"] = torch.cat([spatial, spatial.flip(1)])
+    return out
+
+
+#: Input channels of the grounding maps (`agents.grounding.planner_maps`: source, destination).
+SPATIAL_CHANNELS = 2
 
 
 class VisualPlanner(nn.Module):
@@ -146,7 +155,7 @@ class VisualPlanner(nn.Module):
         channels = 3 * cfg.num_views
         self.unet = UNet2DConditionModel(
             sample_size=cfg.image_size,
-            in_channels=2 * channels,
+            in_channels=2 * channels + (SPATIAL_CHANNELS if cfg.grounding_maps else 0),
             out_channels=channels,
             down_block_types=tuple("CrossAttnDownBlock2D" if a else "DownBlock2D" for a in cfg.attention_levels),
             up_block_types=tuple("CrossAttnUpBlock2D" if a else "UpBlock2D" for a in reversed(cfg.attention_levels)),
@@ -164,6 +173,7 @@ class VisualPlanner(nn.Module):
             nn.init.zeros_(self.unet.conv_out.weight)
             nn.init.zeros_(self.unet.conv_out.bias)
         self.cond_proj = nn.Linear(cfg.embed_dim, cfg.cross_attention_dim)
+        self.training_progress = 0.0  # step / total_steps of the planner stage (`change_weight_now`)
         self.null_token = nn.Parameter(torch.randn(cfg.cross_attention_dim) * 0.02)
         self.noise_scheduler = DDPMScheduler(num_train_timesteps=cfg.num_train_timesteps,
                                              beta_schedule=cfg.beta_schedule,
@@ -197,27 +207,47 @@ class VisualPlanner(nn.Module):
         """The image (model range) from a sampled target: the inverse of `to_target`."""
         return x if self.cfg.target == "image" else (x_cond + 2 * x).clamp(-1, 1)
 
+    def change_weight_now(self) -> float:
+        """w at `training_progress` (0 at the planner's first step, 1 at its last; the trainer sets
+        it): `change_weight`, falling geometrically to `change_weight_end` when that is set."""
+        w0, w1 = self.cfg.change_weight, self.cfg.change_weight_end
+        if w1 is None:
+            return w0
+        return w0 * (w1 / w0) ** min(max(self.training_progress, 0.0), 1.0)
+
     def change_weights(self, x_target: torch.Tensor, x_cond: torch.Tensor) -> torch.Tensor | None:
-        """Per-pixel loss weights (B, 3V, H, W): 1 + `change_weight` where the target differs from
-        the condition (any colour of that view by more than `RESIDUAL_THRESHOLD` levels, the
+        """Per-pixel loss weights (B, 3V, H, W): 1 + w (`change_weight_now`) where the target differs
+        from the condition (any colour of that view by more than `RESIDUAL_THRESHOLD` levels, the
         dataset's residual rule), 1 elsewhere; None when `change_weight` is 0 (the paper's plain mean)."""
-        if self.cfg.change_weight == 0:
+        weight = self.change_weight_now()
+        if weight == 0:
             return None
         b, c, h, w = x_target.shape
         views = (b, self.cfg.num_views, 3, h, w)
         changed = rgb_changed(x_target.view(views), x_cond.view(views), RESIDUAL_THRESHOLD, MODEL_LEVELS_PER_UNIT)
-        weights = 1 + self.cfg.change_weight * changed.to(x_target.dtype)[:, :, None]
+        weights = 1 + weight * changed.to(x_target.dtype)[:, :, None]
         return weights.expand(views).reshape(b, c, h, w)
 
     def predict(self, x_t: torch.Tensor, t: torch.Tensor, x_cond: torch.Tensor, hidden: torch.Tensor,
-                mask: torch.Tensor, direction: torch.Tensor) -> torch.Tensor:
+                mask: torch.Tensor, direction: torch.Tensor, spatial: torch.Tensor | None = None) -> torch.Tensor:
         """The UNet's output (epsilon by default) for x_t at step t given x_cond, the encoded
-        condition (`encode_condition`) and the direction; images as `images_to_model` gives them."""
-        return self.unet(torch.cat([x_t, x_cond], dim=1), t, encoder_hidden_states=hidden,
+        condition (`encode_condition`), the direction and, with `grounding_maps`, the grounding
+        maps `spatial` (B, 2, H, W); images as `images_to_model` gives them."""
+        inputs = [x_t, x_cond]
+        if self.cfg.grounding_maps:
+            if spatial is None or spatial.shape != (x_t.shape[0], SPATIAL_CHANNELS, *x_t.shape[-2:]):
+                raise ValueError(f"planner.grounding_maps: needs the grounding maps ({x_t.shape[0]}, "
+                                 f"{SPATIAL_CHANNELS}, {x_t.shape[-2]}, {x_t.shape[-1]}), got "
+                                 f"{None if spatial is None else tuple(spatial.shape)}")
+            inputs.append(spatial.to(x_t.dtype))
+        elif spatial is not None:
+            raise ValueError("grounding maps given to a planner made without planner.grounding_maps")
+        return self.unet(torch.cat(inputs, dim=1), t, encoder_hidden_states=hidden,
                          encoder_attention_mask=mask, class_labels=direction).sample
 
     def forward(self, x_cond: torch.Tensor, x_target: torch.Tensor, cond_tokens: torch.Tensor,
-                cond_mask: torch.Tensor, direction: torch.Tensor, generator: torch.Generator | None = None):
+                cond_mask: torch.Tensor, direction: torch.Tensor, generator: torch.Generator | None = None,
+                spatial: torch.Tensor | None = None):
         """L_phi on a batch: the denoising MSE (on epsilon by default), averaged within each direction
         present and summed over directions (the reference's forward + backward generation terms).
         The condition is dropped with probability `p_uncond` in training mode only. Returns
@@ -240,7 +270,7 @@ class VisualPlanner(nn.Module):
         drop = torch.rand(b, generator=generator, device=device) < p_drop
         x_t = self.noise_scheduler.add_noise(x0, noise, t)
         hidden, mask = self.encode_condition(cond_tokens, cond_mask, drop)
-        prediction = self.predict(x_t, t, xc, hidden, mask, direction)
+        prediction = self.predict(x_t, t, xc, hidden, mask, direction, spatial)
         if self.cfg.prediction_type == "epsilon":
             target = noise
         elif self.cfg.prediction_type == "v_prediction":
@@ -261,7 +291,8 @@ class VisualPlanner(nn.Module):
 
         terms = per_direction(per_sample(prediction))
         loss = sum(terms.values())
-        info = {"p_dropped": drop.float().mean().item(), **{name: term.item() for name, term in terms.items()}}
+        info = {"p_dropped": drop.float().mean().item(), "change_weight": self.change_weight_now(),
+                **{name: term.item() for name, term in terms.items()}}
         if self.cfg.prediction_type == "sample":
             # The same loss for the prediction x_i = x_{i-1}: a planner that has learned nothing
             # but the copy sits at this level, whatever the weighting.

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import warnings
 from pathlib import Path
 from typing import Any, Mapping
@@ -55,6 +56,7 @@ from agents import samplers
 from agents.alignment import AlignmentModel
 from agents.config import CoTDiffusionConfig
 from agents.ema import make_ema
+from agents.grounding import planner_maps, prompt_slots
 from agents.low_level import LowLevelPolicy
 from agents.planner import VisualPlanner, forward_backward_batch, planner_condition
 from agents.sampling import sample
@@ -134,7 +136,10 @@ class CoTDiffusionPolicy(nn.Module):
         if stage == "planner":
             tokens, mask = self.frozen_condition(batch["x0"], batch["seg0"], batch["x_prev"], batch["seg_prev"],
                                                  batch["end_effector"], batch["prompt"], _object_ids(batch))
-            kwargs = forward_backward_batch(batch["x_prev"], batch["x_cur"], tokens, mask)
+            spatial = None
+            if self.cfg.planner.grounding_maps:
+                spatial, _ = self.grounding_maps(batch["x0"], batch["x_prev"], batch["step"] - 1, batch["prompt"])
+            kwargs = forward_backward_batch(batch["x_prev"], batch["x_cur"], tokens, mask, spatial)
             return self.planner(**kwargs, generator=generator)
         return self.low_level(batch["x_prev"], batch["x_cur"], batch["end_effector"], batch["action"],
                               generator=generator)
@@ -153,6 +158,22 @@ class CoTDiffusionPolicy(nn.Module):
         return planner_condition(prompt_tokens, prompt_mask, z)
 
     @torch.no_grad()
+    def grounding_maps(self, x0, x, subgoals, prompts) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The frozen grounding module (eval mode, no gradients) on (x_0, x, the number of subgoals
+        drawn before x's, the prompts): the planner's maps (B, 2, H, W) and the module's outputs."""
+        grounding = self.alignment.grounding
+        if grounding is None:
+            raise RuntimeError("this policy has no grounding module (grounding.enabled=false)")
+        was_training = grounding.training
+        grounding.eval()
+        try:
+            slots = prompt_slots(list(prompts), grounding.cfg, self.device)
+            out = grounding(x0.to(self.device), x.to(self.device), torch.as_tensor(subgoals), slots)
+        finally:
+            grounding.train(was_training)
+        return planner_maps(out), out
+
+    @torch.no_grad()
     def update_ema(self):
         """One EMA update of `planner_ema` from `planner` (after each planner optimiser step)."""
         self.planner_ema.update_parameters(self.planner)
@@ -163,16 +184,30 @@ class CoTDiffusionPolicy(nn.Module):
         initial observation x_0 (`obs`; if None, the first observation given to `act`). Puts
         the policy in eval mode. `seed` (default `inference.seed`) seeds the sampling noise."""
         self.eval()
+        self._warn_unknown_words(prompt)
         device = self.device
         generator = torch.Generator(device=device)
         generator.manual_seed(self.cfg.inference.seed if seed is None else int(seed))
         with torch.no_grad():
             prompt_tokens, prompt_mask = self.alignment.encoder.encode_prompt([prompt])
-        self._loop = {"prompt_tokens": prompt_tokens, "prompt_mask": prompt_mask, "obs0": None,
-                      "generator": generator, "subgoals": 0}
+        self._loop = {"prompt": prompt, "prompt_tokens": prompt_tokens, "prompt_mask": prompt_mask, "obs0": None,
+                      "rgb0": None, "generator": generator, "subgoals": 0}
         self.last_subgoal, self.last_info = None, {}
         if obs is not None:
-            self._loop["obs0"] = self._observation_tokens(self._observation(obs))
+            o = self._observation(obs)
+            self._loop["obs0"], self._loop["rgb0"] = self._observation_tokens(o), o["rgb"]
+
+    def _warn_unknown_words(self, prompt: Mapping[str, Any]) -> None:
+        """Warn (once per set of words) about prompt words the tokenizer never saw in training:
+        they are split into pieces the model has not learnt to read (a task it was not trained on)."""
+        vocab = self.alignment.encoder.prompt.tokenizer.get_vocab()
+        text = " ".join(piece for kind, piece in prompt.get("segments", ()) if kind == "text")
+        unknown = sorted({w for w in re.findall(r"[A-Za-z]+", text) if f"\u2581{w}" not in vocab})
+        warned = self.__dict__.setdefault("_warned_words", set())
+        if unknown and tuple(unknown) not in warned:
+            warned.add(tuple(unknown))
+            warnings.warn(f"prompt words this policy's tokenizer never saw in training: {unknown} (a task or "
+                          f"wording it was not trained on; they are read as sub-word pieces)", stacklevel=3)
 
     def _observation(self, obs: Mapping[str, Any]) -> dict[str, Any]:
         """The observation as a batch of one: rgb (1, V, 3, H, W) uint8, seg (1, V, H, W) long,
@@ -215,10 +250,17 @@ class CoTDiffusionPolicy(nn.Module):
         o = self._observation(obs)
         tokens, mask = self._observation_tokens(o)
         if loop["obs0"] is None:
-            loop["obs0"] = (tokens, mask)
+            loop["obs0"], loop["rgb0"] = (tokens, mask), o["rgb"]
         obs0, obs0_mask = loop["obs0"]
         z = self.alignment.alignment(obs0, obs0_mask, tokens, mask, loop["prompt_tokens"], loop["prompt_mask"])
         done_logit, progress = self.alignment.progress_head(z)
+        spatial = None
+        if self.alignment.grounding is not None:
+            spatial, grounded = self.grounding_maps(loop["rgb0"], o["rgb"], torch.tensor([loop["subgoals"]]),
+                                                    [loop["prompt"]])
+            if cfg.inference.done_from == "grounding":
+                done_logit = grounded["done"]
+            spatial = spatial if cfg.planner.grounding_maps else None
         done_prob = torch.sigmoid(done_logit).item()
         self.last_info = {"done_prob": done_prob, "progress": progress.item(), "subgoals": loop["subgoals"]}
         limit = cfg.inference.max_subgoals
@@ -227,7 +269,7 @@ class CoTDiffusionPolicy(nn.Module):
             self.last_info["done"] = True
             return None
         cond, cond_mask = planner_condition(loop["prompt_tokens"], loop["prompt_mask"], z)
-        subgoal = self.subgoal(o["rgb"], cond, cond_mask, generator=loop["generator"])
+        subgoal = self.subgoal(o["rgb"], cond, cond_mask, generator=loop["generator"], spatial=spatial)
         action = self.low_level.act(o["rgb"], subgoal, o["end_effector"], generator=loop["generator"])
         loop["subgoals"] += 1
         self.last_subgoal = subgoal[0]
@@ -237,16 +279,17 @@ class CoTDiffusionPolicy(nn.Module):
     @torch.no_grad()
     def subgoal(self, rgb: torch.Tensor, cond: torch.Tensor, cond_mask: torch.Tensor,
                 generator: torch.Generator | None = None, sampler: str | None = None,
-                steps: int | None = None) -> torch.Tensor:
+                steps: int | None = None, spatial: torch.Tensor | None = None) -> torch.Tensor:
         """The next subgoal image (uint8 (B, V, 3, H, W)) from the current one `rgb` under the
-        planner condition (`planner_condition`), as `act` draws it: the EMA planner when
+        planner condition (`planner_condition`) and, with `planner.grounding_maps`, the grounding
+        maps `spatial` (`grounding_maps`), as `act` draws it: the EMA planner when
         `inference.use_ema`, `sampler` (default `inference.sampler`) with this policy's scheduler
         config of it, `steps` (default `inference.sampling_steps`), `planner.guidance_scale`."""
         inference = self.cfg.inference
         sampler = inference.sampler if sampler is None else sampler
         return sample(self.acting_planner, rgb, cond, cond_mask, sampler=sampler,
                       steps=inference.sampling_steps if steps is None else steps, generator=generator,
-                      scheduler_config=self.scheduler_config(sampler))
+                      scheduler_config=self.scheduler_config(sampler), spatial=spatial)
 
     @property
     def acting_planner(self) -> VisualPlanner:
@@ -315,6 +358,8 @@ class CoTDiffusionPolicy(nn.Module):
         parts = {"encoder": self.alignment.encoder, "alignment": self.alignment.alignment,
                  "mask_decoder": self.alignment.mask_decoder, "progress_head": self.alignment.progress_head,
                  "planner": self.planner, "low_level": self.low_level}
+        if self.alignment.grounding is not None:
+            parts["grounding"] = self.alignment.grounding
         return {k: sum(p.numel() for p in m.parameters()) for k, m in parts.items()}
 
 

@@ -95,7 +95,7 @@ DEFAULT_METHOD = "cotd"
 DEFAULT_PRESET = "cpu-tiny"
 #: Config fields that may differ between a checkpoint and the run that resumes it: where the
 #: tokenizer was read from, how the closed loop samples (the guidance scale included) and the
-#: planner's per-pixel loss weight (a fine-tune may lower it: it weighs the loss, it is not part
+#: planner's per-pixel loss weight and its schedule (a fine-tune may lower it: it weighs the loss, it is not part
 #: of the model); the optimisers are checked per stage (`check_resume_config`).
 RESUME_FREE = ("prompt_encoder.tokenizer_path", "inference.", "planner.guidance_scale", "planner.change_weight")
 
@@ -598,6 +598,8 @@ def train_stage(accelerator: Accelerator, args, cfg: CoTDiffusionConfig, policy:
         batch = next(batches)
         t0 = time.perf_counter()
         data_wait = t0 - t_fetch
+        if stage == "planner":  # where the planner's loss-weight schedule is (`change_weight_now`)
+            policy.planner.training_progress = step / max(total - 1, 1)
         loss, info = model(batch, stage)
         mean_loss = accelerator.reduce(loss.detach(), "mean").item()
         if not math.isfinite(mean_loss):

@@ -116,6 +116,10 @@ class TabletopEnv(BaseEnv):
         self.scene_objects: list[Actor] = []
         self.object_info: dict[str, ObjectInfo] = {}
         self.segmentation_map: dict[int, ObjectInfo] = {}
+        # ManiSkill asks for a CUDA renderer by default and warns on every env of a CPU machine
+        # when it falls back; on such a machine ask for the CPU renderer it would end up with.
+        if "render_backend" not in kwargs and not torch.cuda.is_available():
+            kwargs["render_backend"] = "cpu"
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
 
     @property

@@ -39,6 +39,8 @@ from typing import Any, ClassVar
 import numpy as np
 import torch
 
+from safetensors import safe_open
+
 from agents.registry import Registry
 from agents.runs import POLICY_DIR, run_manifest, run_method
 from eval.interface import observe, prompt_sample, to_primitive
@@ -76,7 +78,7 @@ class PolicySpec:
         if self.kind_class.needs_run(self.low_level) and not self.run:
             raise PolicyError(f"policy {self.kind!r} (low_level {self.low_level!r}) needs a run directory")
         if self.run:
-            policy_dir(self.run)  # fails early, in the parent process, with the reason
+            check_checkpoint(policy_dir(self.run))  # fails early, in the parent process, with the reason
 
     @property
     def kind_class(self) -> type["PolicyKind"]:
@@ -88,6 +90,25 @@ class PolicySpec:
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "label": self.label}
+
+
+def check_checkpoint(path: Path) -> Path:
+    """Refuse a damaged policy directory before any episode runs, naming the file: a config.json
+    that is not a JSON object, a model.safetensors whose header cannot be read (a truncated
+    copy), so that a broken run is never scored as a policy that tried and failed."""
+    config = path / "config.json"
+    try:
+        if not isinstance(json.loads(config.read_text()), dict):
+            raise ValueError("not a JSON object")
+    except (ValueError, UnicodeDecodeError) as err:
+        raise PolicyError(f"{config}: not a readable policy config ({err})") from None
+    weights = path / "model.safetensors"
+    try:
+        with safe_open(str(weights), framework="numpy") as f:
+            f.keys()
+    except Exception as err:  # safetensors raises its own SafetensorError for any bad header
+        raise PolicyError(f"{weights}: damaged weights file ({type(err).__name__}: {err})") from None
+    return path
 
 
 def policy_dir(run: str | Path) -> Path:

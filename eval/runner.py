@@ -31,6 +31,7 @@ import json
 import multiprocessing as mp
 import os
 import time
+import warnings
 import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -89,6 +90,9 @@ def check_seeds(spec: PolicySpec, task: str, seeds: Sequence[int]) -> None:
     if trained is None:
         raise SeedOverlapError(f"{spec.run}: no data.json (the record of its training seeds, written by "
                                f"agents.train); cannot check that the evaluation seeds are held out")
+    if trained and task not in trained:
+        warnings.warn(f"{spec.run} was trained on {sorted(trained)}, never on {task}: its results there measure "
+                      f"transfer to an unseen task", stacklevel=2)
     used = set()
     for seeds_of_level in trained.get(task, {}).values():
         used.update(seeds_of_level)

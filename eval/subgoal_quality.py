@@ -177,11 +177,15 @@ def acting_planner(policy: CoTDiffusionPolicy):
 
 
 def sample_condition(policy: CoTDiffusionPolicy, s: dict[str, Any]):
-    """(the observation x_{i-1} as `act` builds it, prompt tokens + z_align, their mask) of sample `s`."""
+    """(the observation x_{i-1} as `act` builds it, prompt tokens + z_align, their mask, the
+    grounding maps or None) of sample `s` (i - 1 subgoals drawn before x_{i-1})."""
     o0, o = policy._observation(observation(s, "0")), policy._observation(observation(s, "prev"))
     cond, cond_mask = policy.frozen_condition(o0["rgb"], o0["seg"], o["rgb"], o["seg"], o["end_effector"],
                                               [s["prompt"]], o["object_ids"])
-    return o, cond, cond_mask
+    spatial = None
+    if policy.cfg.planner.grounding_maps:
+        spatial, _ = policy.grounding_maps(o0["rgb"], o["rgb"], torch.tensor([int(s["step"]) - 1]), [s["prompt"]])
+    return o, cond, cond_mask, spatial
 
 
 @torch.no_grad()
@@ -189,9 +193,10 @@ def next_subgoal(policy: CoTDiffusionPolicy, s: dict[str, Any], sampler: str, st
     """The subgoal the policy generates from x_{i-1} of sample `s` (uint8 (V, 3, H, W), on the
     policy's device), the noise generator seeded with `seed`, as `act` samples it (the checkpoint's
     scheduler config of `sampler`)."""
-    o, cond, cond_mask = sample_condition(policy, s)
+    o, cond, cond_mask, spatial = sample_condition(policy, s)
     generator = torch.Generator(device=policy.device).manual_seed(int(seed))
-    return policy.subgoal(o["rgb"], cond, cond_mask, generator=generator, sampler=sampler, steps=steps)[0]
+    return policy.subgoal(o["rgb"], cond, cond_mask, generator=generator, sampler=sampler, steps=steps,
+                          spatial=spatial)[0]
 
 
 @torch.no_grad()
@@ -200,7 +205,7 @@ def condition_effect(policy: CoTDiffusionPolicy, s: dict[str, Any], seed: int) -
     of the next subgoal from x_{i-1} of sample `s` at t = T-1 from the seeded noise x_T, with the
     prompt tokens + z_align and with the null condition (what classifier-free guidance drops)."""
     planner = acting_planner(policy)
-    o, cond, cond_mask = sample_condition(policy, s)
+    o, cond, cond_mask, spatial = sample_condition(policy, s)
     device = policy.device
     xc = images_to_model(o["rgb"]).to(device)
     generator = torch.Generator(device=device).manual_seed(int(seed))
@@ -209,8 +214,8 @@ def condition_effect(policy: CoTDiffusionPolicy, s: dict[str, Any], seed: int) -
     direction = torch.full((1,), planner.FORWARD, dtype=torch.long, device=device)
     hidden, mask = planner.encode_condition(cond, cond_mask)
     null, null_mask = planner.encode_condition(cond, cond_mask, drop=torch.ones(1, dtype=torch.bool, device=device))
-    with_cond = planner.predict(x_t, t, xc, hidden, mask, direction)
-    without = planner.predict(x_t, t, xc, null, null_mask, direction)
+    with_cond = planner.predict(x_t, t, xc, hidden, mask, direction, spatial)
+    without = planner.predict(x_t, t, xc, null, null_mask, direction, spatial)
     return (with_cond - without).abs().mean().item(), with_cond.abs().mean().item()
 
 

@@ -322,6 +322,22 @@ def test_change_weight_weights_the_pixels_that_change(monkeypatch):
         PlannerConfig.from_preset("cpu-tiny", change_weight=-1.0)
 
 
+def test_change_weight_falls_geometrically_over_the_stage_when_scheduled():
+    planner = VisualPlanner(PlannerConfig.from_preset("cpu-tiny", change_weight=100.0, change_weight_end=2.0))
+    weights = []
+    for progress in (0.0, 0.5, 1.0, 2.0):
+        planner.training_progress = progress
+        weights.append(planner.change_weight_now())
+    assert weights == pytest.approx([100.0, math.sqrt(200.0), 2.0, 2.0])
+    planner.training_progress = 0.5
+    x_prev, x_next = scene(32, 4, 4, 5), scene(32, 18, 20, 5)
+    assert planner.change_weights(images_to_model(x_next), images_to_model(x_prev)).unique().tolist() == \
+        pytest.approx([1.0, 1.0 + math.sqrt(200.0)])
+    assert VisualPlanner(PlannerConfig.from_preset("cpu-tiny", change_weight=9.0)).change_weight_now() == 9.0
+    with pytest.raises(ValueError, match="change_weight_end"):
+        PlannerConfig.from_preset("cpu-tiny", change_weight=0.0, change_weight_end=2.0)
+
+
 def test_zero_init_output_starts_as_the_copy_baseline_and_still_learns():
     """`zero_init_output`: an untrained residual planner samples x_(i-1) exactly; one AdamW step
     moves it off zero (the last convolution gets a gradient), and training then beats the copy."""

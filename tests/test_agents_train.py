@@ -103,8 +103,11 @@ def test_one_config_with_dotted_overrides_and_named_mismatches(dataset):
         CoTDiffusionConfig.from_preset("cpu-tiny").for_data(64, ("front", "top"), keep={"planner.image_size"})
     with pytest.raises(ValueError, match=r"top-view-maps reads the top view"):
         CoTDiffusionConfig.from_preset("cpu-small").for_data(32, ("front",))
-    adapted = CoTDiffusionConfig.from_preset("cpu-small", **{"low_level.encoder": "conv-keypoints"}).for_data(
-        32, ("front",))
+    with pytest.raises(ValueError, match=r"grounding.top_view_index=1 must name the 'top' view"):
+        CoTDiffusionConfig.from_preset("cpu-small", **{"low_level.encoder": "conv-keypoints"}).for_data(32, ("front",))
+    adapted = CoTDiffusionConfig.from_preset("cpu-small", **{
+        "low_level.encoder": "conv-keypoints", "grounding.enabled": False, "planner.grounding_maps": False,
+        "inference.done_from": "progress_head"}).for_data(32, ("front",))
     assert {adapted.get(p) for p in adapted.AGREEMENT["image_size"]} == {32}
     assert {adapted.get(p) for p in adapted.AGREEMENT["num_views"]} == {1}
     assert config_diff(cfg.to_dict(), cfg.with_overrides(**{"low_level.head": "gcbc"}).to_dict()) == [
@@ -156,12 +159,20 @@ def test_planner_stage_leaves_the_alignment_module_alone(dataset, batch):
 
 
 # ------------------------------------------------------------------------------------ policy
-def test_reset_and_act_give_an_action_then_stop_when_done(dataset):
-    policy = make_policy(dataset)
+def done_bias(policy: CoTDiffusionPolicy) -> torch.Tensor:
+    """The bias of the done logit of the head `inference.done_from` names."""
+    if policy.cfg.inference.done_from == "grounding":
+        return policy.alignment.grounding.done_out[-1].bias
+    return policy.alignment.progress_head.net[-1].bias
+
+
+@pytest.mark.parametrize("done_from", ["grounding", "progress_head"])
+def test_reset_and_act_give_an_action_then_stop_when_done(dataset, done_from):
+    policy = make_policy(dataset, **{"inference.done_from": done_from})
     sample = dataset[0]
-    head = policy.alignment.progress_head.net[-1]
+    bias = done_bias(policy)
     with torch.no_grad():
-        head.bias[0] = -50.0  # not done
+        bias[0] = -50.0  # not done
     policy.reset(sample["prompt"], obs_of(sample, "0"))
     action = policy.act(obs_of(sample, "prev"))
     assert isinstance(action, np.ndarray) and action.shape == (6,) and action.dtype == np.float32
@@ -170,7 +181,7 @@ def test_reset_and_act_give_an_action_then_stop_when_done(dataset):
     assert subgoal.dtype == torch.uint8 and subgoal.shape == sample["x_cur"].shape
     assert 0 <= policy.last_info["done_prob"] < 0.5 and policy.last_info["subgoals"] == 1
     with torch.no_grad():
-        head.bias[0] = 50.0  # the progress head says the chain is done
+        bias[0] = 50.0  # the head says the chain is done
     assert policy.act(obs_of(sample, "cur")) is None and policy.last_info["done"]
     policy.reset(sample["prompt"], obs_of(sample, "0"))  # done is not taken before min_subgoals (1)
     assert policy.act(obs_of(sample, "0")) is not None and policy.last_info["done_prob"] > 0.5
@@ -182,7 +193,7 @@ def test_reset_and_act_give_an_action_then_stop_when_done(dataset):
 def test_act_stops_after_max_subgoals_and_repeats_with_the_seed(dataset):
     policy = make_policy(dataset, **{"inference.max_subgoals": 1})
     with torch.no_grad():
-        policy.alignment.progress_head.net[-1].bias[0] = -50.0
+        done_bias(policy)[0] = -50.0
     sample = dataset[0]
     runs = []
     for _ in range(2):
@@ -357,3 +368,12 @@ def test_low_level_errors_and_their_benchmark_table(dataset, demos, tmp_path, ca
     assert list(results) == ["SweepWithoutExceeding-v1"]
     assert results["SweepWithoutExceeding-v1"]["pick_median_cm"] == pytest.approx(summary["pick_median_cm"])
     assert "gcbc on top-view-maps" in capsys.readouterr().out
+
+
+def test_a_prompt_with_words_the_tokenizer_never_saw_is_warned_about_not_refused(dataset):
+    policy = make_policy(dataset)
+    sample = dataset[0]
+    prompt = {**sample["prompt"], "segments": [("text", "Zorble the blicket.")] + list(sample["prompt"]["segments"])}
+    with pytest.warns(UserWarning, match=r"never saw in training: \['Zorble', 'blicket'\]"):
+        policy.reset(prompt, obs_of(sample, "0"))
+    assert policy.act(obs_of(sample, "prev")) is None or policy.last_subgoal is not None

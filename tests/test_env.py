@@ -206,3 +206,9 @@ def test_workspace_corners_reachable_top_down(env64):
                     if all(planner.ik(top_down_pose((x, y, z), a)) is None for a in (yaw, yaw + np.pi)):
                         misses.append((x, y, z, round(yaw, 2)))
     assert not misses, f"unreachable top-down poses (x, y, z, yaw): {misses}"
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a machine without CUDA")
+def test_a_machine_without_cuda_asks_for_the_cpu_renderer_and_is_not_warned(env64):
+    """ManiSkill's default CUDA renderer falls back to the CPU with a warning on every env here."""
+    assert env64.unwrapped.backend.render_backend == "sapien_cpu"

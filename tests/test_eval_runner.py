@@ -15,7 +15,7 @@ from cotd_maniskill.dataset import KeyframeDataset
 from eval import runner
 from eval.interface import from_primitive, observe, prompt_sample, to_primitive
 from eval.policies import Agent, PolicyError, PolicySpec, make_agent
-from eval.runner import EvalSetting, SeedOverlapError, read_records, run_episodes, summarize
+from eval.runner import EvalSetting, SeedOverlapError, check_seeds, read_records, run_episodes, summarize
 
 TASK = "PickInOrderThenRestore-v1"
 RES = 32
@@ -171,6 +171,23 @@ def test_training_seeds_are_refused(tiny_run, demos):
         run_episodes(PolicySpec("cotd", run=str(tiny_run)), "reasoning", "L1", None, trained, progress=False)
     with pytest.raises(ValueError, match="differs from the policy's image size"):
         run_episodes(PolicySpec("cotd", run=str(tiny_run)), "reasoning", "L1", None, SEEDS, camera_size=64)
+    with pytest.warns(UserWarning, match=r"never on SweepWithoutExceeding-v1: its results there measure transfer"):
+        check_seeds(PolicySpec("cotd", run=str(tiny_run)), "SweepWithoutExceeding-v1", SEEDS)
+
+
+def test_a_damaged_run_is_refused_before_any_episode_naming_the_file(tiny_run, tmp_path):
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_run, broken)
+    weights = broken / "policy" / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:100])
+    with pytest.raises(PolicyError, match=r"policy/model.safetensors: damaged weights file"):
+        PolicySpec("cotd", run=str(broken))
+    shutil.copy(tiny_run / "policy" / "model.safetensors", weights)
+    (broken / "policy" / "config.json").write_text("{\n  oops")
+    with pytest.raises(PolicyError, match=r"policy/config.json: not a readable policy config"):
+        PolicySpec("cotd", run=str(broken))
 
 
 def test_bad_input(tmp_path):

@@ -1,0 +1,268 @@
+"""Grounding maps: where the object that moves next is, and where it goes, over the top view
+(a departure from the reference, `grounding.enabled`; off in the `paper` preset).
+
+The reference's semantic alignment module has to get "which object moves next and where" out of
+a single vector z_align; at CPU scale it does not (docs/results.md#the-alignment-stage-on-pick-in-order:
+its mask decoder predicts the same map for every sample). This module answers the question
+densely, where fully convolutional networks learn it from a few hundred samples:
+
+1. **Templates.** A small U-Net gives unit-norm per-pixel features of the top views of x_0, of
+   the current image x and of every prompt image (in reading order, at most `max_assets`). A
+   prompt image's template is the mean feature over its objects' pixels (the assets' stored
+   segmentation ids); its cosine similarity with every pixel of x and of x_0 is a map of where
+   that object is now and where it was at the start. Scene images ("... to this setup
+   {scene}") are rendered by the same camera, so their own object mask is a third map: where
+   the objects go. These 3 x `max_assets` prior maps are the same whatever the task.
+2. **Context.** The prompt's bag of words (hashed into `text_buckets`), which prompt slots are
+   filled, and the number of subgoals drawn so far (0 for the first step: this is what tells
+   the first step of a "... then restore" chain from its last, whose images are equal) give a
+   context vector. A pointer reads it into a softmax over the prior maps, once for the source
+   and once for the destination (e.g. "the slot of container k" at step k).
+3. **Maps.** A U-Net over [x_0, x, x - x_0, the priors, the two pointed priors, the context
+   broadcast over the pixels] gives the source and destination logits over the pixels and, from
+   its pooled features and the context, whether the chain is done.
+
+Trained in the alignment stage (`AlignmentModel.forward`) by cross-entropy against the
+segmentation of the objects that moved between consecutive keyframes (`grounding_targets`);
+at test time it sees only images, the prompt and the subgoal count. The planner takes
+`planner_maps` (each map's softmax over the pixels, scaled to a peak of 1) as two input channels.
+"""
+
+from __future__ import annotations
+
+import re
+import zlib
+from dataclasses import dataclass
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from agents.config import GroundingConfig
+from agents.layers import mlp
+from agents.top_view_maps import TopViewUNet
+
+WORD = re.compile(r"[a-z]+")
+#: Side of the crop around a prompt image's objects from which its template is read (pixels at
+#: the grounding resolution; the rest of a prompt image is empty table).
+TEMPLATE_CROP = 32
+#: The share of an object's pixels that must be new (or gone) for it to count as moved.
+MOVED_SHARE = 0.5
+#: Channels the context vector is broadcast into at the maps' U-Net input.
+CONTEXT_CHANNELS = 4
+
+
+@dataclass
+class PromptSlots:
+    """The prompt images of a batch as the grounding module reads them: top views `rgb`
+    (B, A, 3, H, W) uint8, their objects' pixels `mask` (B, A, H, W) bool, `filled` (B, A) bool,
+    `scene` (B, A) bool (a scene image, drawn by the observation's camera), and the prompt's
+    words as hashed buckets (`words`, flat, with `offsets` per sample, for `nn.EmbeddingBag`)."""
+
+    rgb: torch.Tensor
+    mask: torch.Tensor
+    filled: torch.Tensor
+    scene: torch.Tensor
+    words: torch.Tensor
+    offsets: torch.Tensor
+
+
+def _array(value) -> torch.Tensor:
+    return value if isinstance(value, torch.Tensor) else torch.as_tensor(np.asarray(value))
+
+
+def prompt_slots(prompts: Sequence[Mapping[str, Any]], cfg: GroundingConfig, device=None) -> PromptSlots:
+    """Read a batch of prompts (`sample["prompt"]` of the dataset: segments in reading order and
+    assets with rgb / segmentation (V, ...) and segmentation_ids) into `PromptSlots`."""
+    a_max, size, v = cfg.max_assets, cfg.image_size, cfg.top_view_index
+    b = len(prompts)
+    rgb = torch.zeros(b, a_max, 3, size, size, dtype=torch.uint8)
+    mask = torch.zeros(b, a_max, size, size, dtype=torch.bool)
+    filled = torch.zeros(b, a_max, dtype=torch.bool)
+    scene = torch.zeros(b, a_max, dtype=torch.bool)
+    words: list[int] = []
+    offsets: list[int] = []
+    for i, prompt in enumerate(prompts):
+        segments, assets = list(prompt["segments"]), prompt.get("assets", {})
+        names = list(dict.fromkeys(name for kind, name in segments if kind == "image"))
+        if len(names) > a_max:
+            raise ValueError(f"a prompt with {len(names)} images ({names}) exceeds grounding.max_assets={a_max}")
+        for j, name in enumerate(names):
+            if name not in assets:
+                raise KeyError(f"prompt image {{{name}}} has no asset; assets: {sorted(assets)}")
+            asset = assets[name]
+            image = _array(asset["rgb"])[v]
+            seg = _array(asset["segmentation"])[v]
+            if tuple(image.shape) != (3, size, size):
+                raise ValueError(f"prompt image {{{name}}}: top view {tuple(image.shape)}, the grounding module "
+                                 f"was made for (3, {size}, {size}) (grounding.image_size)")
+            ids = torch.tensor([int(k) for k in asset.get("segmentation_ids", {})], dtype=torch.long)
+            rgb[i, j] = image.to(torch.uint8)
+            mask[i, j] = torch.isin(seg.long(), ids)
+            filled[i, j] = True
+            scene[i, j] = asset.get("kind") == "scene"
+        text = " ".join(piece for kind, piece in segments if kind == "text").lower()
+        offsets.append(len(words))
+        words.extend(zlib.crc32(w.encode()) % cfg.text_buckets for w in WORD.findall(text))
+    return PromptSlots(rgb.to(device), mask.to(device), filled.to(device), scene.to(device),
+                       torch.tensor(words, dtype=torch.long, device=device),
+                       torch.tensor(offsets, dtype=torch.long, device=device))
+
+
+def grounding_targets(seg_from: torch.Tensor, seg_to: torch.Tensor, objects: Sequence[Mapping[int, Any]],
+                      min_pixels: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What moved between two keyframes, from their top-view segmentations (B, H, W): an object
+    (an id of the sample's `objects`) moved if at least `min_pixels` of its pixels differ and at
+    least `MOVED_SHARE` of its pixels after (or before) are new (or gone): an object that was only
+    covered or uncovered by another one (a container the moved object leaves or lands on) keeps
+    most of its pixels. Returns the source (its pixels before, (B, H, W) bool), the destination
+    (its pixels after) and `valid` (B,) (something moved and is visible in both)."""
+    source = torch.zeros(seg_from.shape, dtype=torch.bool, device=seg_from.device)
+    destination = torch.zeros_like(source)
+    for i, table in enumerate(objects):
+        for key in table:
+            before, after = seg_from[i] == int(key), seg_to[i] == int(key)
+            new, gone = int((after & ~before).sum()), int((before & ~after).sum())
+            share = max(new / max(int(after.sum()), 1), gone / max(int(before.sum()), 1))
+            if new + gone >= min_pixels and share >= MOVED_SHARE:
+                source[i] |= before
+                destination[i] |= after
+    valid = source.flatten(1).any(1) & destination.flatten(1).any(1)
+    return source, destination, valid
+
+
+def _image(x: torch.Tensor) -> torch.Tensor:
+    return x.float() / 127.5 - 1.0
+
+
+class GroundingNet(nn.Module):
+    """See the module docstring. `forward(x0, x, subgoals, slots) -> {"source", "destination"
+    (B, H, W) logits, "done" (B,) logit}`; x0 / x are uint8 (B, V, 3, H, W) (the top view is read)."""
+
+    def __init__(self, cfg: GroundingConfig):
+        super().__init__()
+        self.cfg = cfg
+        a, d = cfg.max_assets, cfg.context_dim
+        self.features = TopViewUNet(3, cfg.feature_channels)
+        self.feature_out = nn.Conv2d(cfg.feature_channels[0], cfg.feature_channels[0], 1)
+        self.log_scale = nn.Parameter(torch.tensor(float(np.log(5.0))))
+        self.words = nn.EmbeddingBag(cfg.text_buckets, d, mode="mean")
+        self.steps = nn.Embedding(cfg.max_steps, d)
+        self.context = mlp([2 * d + 2 * a, 2 * d, d])
+        self.pointer = nn.Linear(d, 2 * 3 * a)
+        self.context_planes = nn.Linear(d, CONTEXT_CHANNELS)
+        self.trunk = TopViewUNet(9 + 3 * a + 2 + CONTEXT_CHANNELS, cfg.channels)
+        self.maps_out = nn.Conv2d(cfg.channels[0], 2, 1)
+        self.done_out = mlp([2 * cfg.channels[0] + d, 2 * d, 1])
+
+    def top(self, images: torch.Tensor) -> torch.Tensor:
+        size = self.cfg.image_size
+        if images.dtype != torch.uint8 or images.ndim != 5 or tuple(images.shape[-3:]) != (3, size, size):
+            raise ValueError(f"expected uint8 images (B, V, 3, {size}, {size}) (grounding.image_size), got "
+                             f"{images.dtype} {tuple(images.shape)}")
+        return images[:, self.cfg.top_view_index]
+
+    def pixel_features(self, images: torch.Tensor) -> torch.Tensor:
+        """uint8 (N, 3, H, W) -> unit-norm features (N, C, H, W)."""
+        return F.normalize(self.feature_out(self.features(_image(images))), dim=1)
+
+    def templates(self, slots: PromptSlots) -> torch.Tensor:
+        """(B, A, C) unit-norm templates of the prompt images (0 for empty slots): the mean
+        feature over each image's object pixels, read from a `TEMPLATE_CROP` crop around them."""
+        b, a = slots.filled.shape
+        filled = slots.filled.flatten()
+        rgb, mask = slots.rgb.flatten(0, 1)[filled], slots.mask.flatten(0, 1)[filled]
+        size, crop = rgb.shape[-1], min(TEMPLATE_CROP, rgb.shape[-1])
+        crops_rgb, crops_mask = [], []
+        for image, m in zip(rgb, mask):
+            rows, cols = m.any(1).nonzero(), m.any(0).nonzero()
+            centre = ((int(rows.min()) + int(rows.max())) // 2, (int(cols.min()) + int(cols.max())) // 2) if len(rows) \
+                else (size // 2, size // 2)
+            r0, c0 = (min(max(c - crop // 2, 0), size - crop) for c in centre)
+            crops_rgb.append(image[:, r0:r0 + crop, c0:c0 + crop])
+            crops_mask.append(m[r0:r0 + crop, c0:c0 + crop])
+        out = torch.zeros(b * a, self.feature_out.out_channels, device=rgb.device)
+        if crops_rgb:
+            feats = self.pixel_features(torch.stack(crops_rgb))
+            m = torch.stack(crops_mask).unsqueeze(1).to(feats.dtype)
+            out = out.to(feats.dtype)
+            out[filled] = F.normalize((feats * m).sum((2, 3)) / m.sum((2, 3)).clamp_min(1.0), dim=1)
+        return out.view(b, a, -1)
+
+    def priors(self, x0: torch.Tensor, x: torch.Tensor, slots: PromptSlots) -> torch.Tensor:
+        """The 3 x max_assets prior maps (S B, 3A, H, W) of the images x (S B: S streams of the
+        B samples of x0 and the prompts): each prompt image's similarity with x and with x_0,
+        then its own object mask where it is a scene image (0 for empty slots)."""
+        streams = x.shape[0] // x0.shape[0]
+        feats = self.pixel_features(torch.cat([x, x0]))
+        fx, fx0 = feats[:x.shape[0]], feats[x.shape[0]:].repeat(streams, 1, 1, 1)
+        templates = self.templates(slots).repeat(streams, 1, 1)
+        scale = self.log_scale.exp()
+        sim_x = torch.einsum("bac,bchw->bahw", templates, fx) * scale
+        sim_x0 = torch.einsum("bac,bchw->bahw", templates, fx0) * scale
+        own = (slots.mask & slots.scene[:, :, None, None]).to(fx.dtype).repeat(streams, 1, 1, 1)
+        return torch.cat([sim_x, sim_x0, own], dim=1)
+
+    def forward(self, x0: torch.Tensor, x: torch.Tensor, subgoals: torch.Tensor, slots: PromptSlots) -> dict:
+        """x0 and the prompts (`slots`) for B samples; x and subgoals for S B (S streams of the
+        same samples, stream-major: x0 and the prompts are encoded once)."""
+        x0, x = self.top(x0), self.top(x)
+        b = x0.shape[0]
+        if slots.filled.shape[0] != b or x.shape[0] % b or subgoals.shape != (x.shape[0],):
+            raise ValueError(f"batch sizes: x0 {b}, prompts {slots.filled.shape[0]}, x {x.shape[0]} and subgoals "
+                             f"{tuple(subgoals.shape)} (a multiple of the x0 batch)")
+        streams = x.shape[0] // b
+        priors = self.priors(x0, x, slots)
+        steps = subgoals.long().clamp(0, self.cfg.max_steps - 1).to(x.device)
+        prompt = torch.cat([self.words(slots.words, slots.offsets), slots.filled.float(), slots.scene.float()], 1)
+        context = self.context(torch.cat([prompt.repeat(streams, 1), self.steps(steps)], dim=1))
+        x0 = x0.repeat(streams, 1, 1, 1)
+        pointed = torch.einsum("bkp,bphw->bkhw", self.pointer(context).view(-1, 2, priors.shape[1]).softmax(-1), priors)
+        h, w = x.shape[-2:]
+        xi, x0i = _image(x), _image(x0)
+        trunk = self.trunk(torch.cat([x0i, xi, xi - x0i, priors, pointed,
+                                      self.context_planes(context)[:, :, None, None].expand(-1, -1, h, w)], dim=1))
+        maps = self.maps_out(trunk)
+        pooled = torch.cat([trunk.mean((2, 3)), trunk.amax((2, 3)), context], dim=1)
+        return {"source": maps[:, 0], "destination": maps[:, 1], "done": self.done_out(pooled)[:, 0]}
+
+    def loss(self, out: dict, source: torch.Tensor, destination: torch.Tensor, valid: torch.Tensor,
+             done: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+        """Cross-entropy of each map's softmax over the pixels against the uniform distribution
+        over the target pixels (samples with a `valid` target only), BCE on done. The info's
+        `*_hit` is the share of valid samples whose most likely pixel is a target pixel,
+        `*_chance` that of a pixel drawn at random (the targets' mean area share), `*_excess`
+        the loss above its floor (0: the map is the target)."""
+        cfg = self.cfg
+        info: dict[str, float] = {}
+        map_loss = out["source"].new_zeros(())
+        for name, target in (("source", source), ("destination", destination)):
+            logits = out[name].flatten(1)[valid]
+            t = target.flatten(1)[valid].to(logits.dtype)
+            if logits.shape[0]:
+                ce = -(t / t.sum(1, keepdim=True) * logits.log_softmax(1)).sum(1).mean()
+                map_loss = map_loss + ce
+                hit = t.gather(1, logits.argmax(1, keepdim=True)).mean().item()
+                info[f"{name}_loss"], info[f"{name}_hit"] = ce.item(), hit
+                # the loss above its floor, the entropy log(n) of the uniform target over n pixels
+                info[f"{name}_excess"] = ce.item() - t.sum(1).log().mean().item()
+                info[f"{name}_chance"] = t.mean().item()
+        done_loss = F.binary_cross_entropy_with_logits(out["done"], done.float())
+        info["done_loss"] = done_loss.item()
+        info["done_acc"] = ((out["done"] > 0) == done.bool()).float().mean().item()
+        return cfg.map_loss_weight * map_loss + cfg.done_loss_weight * done_loss, info
+
+
+def planner_maps(out: dict) -> torch.Tensor:
+    """The planner's two input channels (B, 2, H, W): the source and destination softmax over
+    the pixels, each scaled to a peak of 1."""
+    maps = []
+    for name in ("source", "destination"):
+        p = out[name].flatten(1).softmax(1)
+        maps.append((p / p.amax(1, keepdim=True)).view_as(out[name]))
+    return torch.stack(maps, dim=1)
+
+
+__all__ = ["GroundingNet", "PromptSlots", "grounding_targets", "planner_maps", "prompt_slots"]

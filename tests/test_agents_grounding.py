@@ -1,0 +1,134 @@
+"""The grounding module (`agents.grounding`): its inputs from prompts, its targets from
+segmentations, that it learns on a tiny demo set, and how the planner and the closed loop read it."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from agents.alignment import AlignmentModel
+from agents.config import CoTDiffusionConfig
+from agents.grounding import GroundingNet, grounding_targets, planner_maps, prompt_slots
+from agents.planner import forward_backward_batch
+from cotd_maniskill import gen_demos
+from cotd_maniskill.dataset import KeyframeDataset, collate
+
+KEYS = ("x0", "x_prev", "x_cur", "seg_prev", "seg_cur", "seg_next", "step", "is_last")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread(one_torch_thread):
+    """Every test here runs on one torch thread (see conftest)."""
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> KeyframeDataset:
+    out = tmp_path_factory.mktemp("reasoning")
+    gen_demos.main(["--task", "reasoning", "--num-episodes", "4", "--obs-res", "32", "--out", str(out)])
+    return KeyframeDataset(out)
+
+
+def tiny(dataset, **overrides) -> CoTDiffusionConfig:
+    return CoTDiffusionConfig.from_preset("cpu-tiny", **overrides).for_data(dataset.files[0].obs_res, dataset.views)
+
+
+def test_prompt_slots_read_the_images_in_reading_order_with_their_objects(dataset):
+    sample = dataset[0]
+    cfg = tiny(dataset).grounding
+    slots = prompt_slots([sample["prompt"]], cfg)
+    names = list(dict.fromkeys(n for kind, n in sample["prompt_segments"] if kind == "image"))
+    assert slots.filled[0].tolist() == [True] * len(names) + [False] * (cfg.max_assets - len(names))
+    for j, name in enumerate(names):
+        asset = sample["prompt_assets"][name]
+        ids = [int(k) for k in asset["segmentation_ids"]]
+        expected = torch.isin(asset["segmentation"][cfg.top_view_index], torch.tensor(ids))
+        assert torch.equal(slots.mask[0, j], expected) and expected.any()
+        assert torch.equal(slots.rgb[0, j], asset["rgb"][cfg.top_view_index])
+    assert not slots.scene.any()  # pick-in-order's prompt images are objects, not scenes
+    assert slots.words.numel() > 3 and slots.offsets.tolist() == [0]
+    with pytest.raises(ValueError, match=r"exceeds grounding.max_assets=1"):
+        prompt_slots([sample["prompt"]], cfg.replace(max_assets=1))
+
+
+def test_targets_are_the_pixels_of_what_moved_not_of_what_it_covers():
+    seg_from = torch.zeros(2, 10, 10, dtype=torch.long)
+    seg_from[:, 5:10, 5:10] = 7  # a container
+    seg_from[:, 0, 9] = 6  # an object that stays
+    seg_to = seg_from.clone()
+    seg_from[0, 1:3, 1:3] = 5  # sample 0: object 5 moves from the top left onto the container
+    seg_to[0, 6:8, 6:8] = 5
+    seg_from[1, 1, 1] = seg_to[1, 1, 1] = 5  # sample 1: nothing moves
+    source, destination, valid = grounding_targets(seg_from, seg_to, [{5: {}, 6: {}, 7: {}}] * 2, min_pixels=2)
+    assert valid.tolist() == [True, False]
+    assert torch.equal(source[0], seg_from[0] == 5) and torch.equal(destination[0], seg_to[0] == 5)
+    assert not source[1].any() and not destination[1].any()
+
+
+def test_grounding_losses_fall_and_its_maps_beat_chance_on_the_tiny_set(dataset):
+    torch.manual_seed(0)
+    model = AlignmentModel(tiny(dataset).alignment_parts())
+    g = model.grounding
+    batch = collate([dataset[i] for i in range(len(dataset))])
+    t = {k: batch[k] for k in KEYS}
+    opt = torch.optim.Adam(g.parameters(), lr=3e-3)
+    _, first = model.grounding_loss(batch, t)
+    for _ in range(60):
+        loss, info = model.grounding_loss(batch, t)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    g.eval()
+    with torch.no_grad():
+        _, info = model.grounding_loss(batch, t)
+    for name in ("source", "destination"):
+        assert info[f"{name}_excess"] < 0.5 * first[f"{name}_excess"]
+        assert info[f"{name}_hit"] >= 0.8 and info[f"{name}_hit"] > 10 * info[f"{name}_chance"]
+    assert info["done_acc"] == 1.0
+    # the align stage logs the same checks
+    _, align_info = model(batch)
+    assert {"grounding_source_hit", "grounding_destination_chance", "grounding_done_acc"} <= set(align_info)
+
+
+def test_maps_are_distributions_scaled_to_a_peak_of_one_and_swap_for_backward_generation():
+    out = {"source": torch.randn(3, 8, 8), "destination": torch.randn(3, 8, 8)}
+    maps = planner_maps(out)
+    assert maps.shape == (3, 2, 8, 8) and torch.allclose(maps.flatten(2).amax(2), torch.ones(3, 2))
+    assert torch.equal(maps[:, 0].flatten(1).argmax(1), out["source"].flatten(1).argmax(1))
+    x = torch.zeros(3, 2, 3, 8, 8, dtype=torch.uint8)
+    kwargs = forward_backward_batch(x, x, torch.zeros(3, 4, 5), torch.ones(3, 4, dtype=torch.bool), maps)
+    assert torch.equal(kwargs["spatial"][3:, 0], maps[:, 1]) and torch.equal(kwargs["spatial"][3:, 1], maps[:, 0])
+
+
+def test_a_planner_with_grounding_maps_needs_them_and_a_config_without_grounding_refuses_them(dataset):
+    from agents.policy import CoTDiffusionPolicy
+
+    policy = CoTDiffusionPolicy(tiny(dataset))
+    sample = collate([dataset[0]])
+    with pytest.raises(ValueError, match=r"planner.grounding_maps: needs the grounding maps"):
+        policy.subgoal(sample["x_prev"], *policy.frozen_condition(
+            sample["x0"], sample["seg0"], sample["x_prev"], sample["seg_prev"], sample["end_effector"],
+            sample["prompt"]), steps=1)
+    spatial, out = policy.grounding_maps(sample["x0"], sample["x_prev"], sample["step"] - 1, sample["prompt"])
+    subgoal = policy.subgoal(sample["x_prev"], *policy.frozen_condition(
+        sample["x0"], sample["seg0"], sample["x_prev"], sample["seg_prev"], sample["end_effector"],
+        sample["prompt"]), steps=1, spatial=spatial)
+    assert subgoal.shape == sample["x_prev"].shape and out["done"].shape == (1,)
+    with pytest.raises(ValueError, match=r"planner.grounding_maps=true needs grounding.enabled=true"):
+        tiny(dataset, **{"grounding.enabled": False})
+    paper_like = tiny(dataset, **{"grounding.enabled": False, "planner.grounding_maps": False,
+                                  "inference.done_from": "progress_head"})
+    assert CoTDiffusionPolicy(paper_like).alignment.grounding is None
+    with pytest.raises(ValueError, match=r"batch sizes"):
+        GroundingNet(tiny(dataset).grounding)(sample["x0"], sample["x_prev"], torch.zeros(2), prompt_slots(
+            sample["prompt"], tiny(dataset).grounding))
+
+
+def test_the_grounding_benchmark_prints_held_out_hit_rates(dataset, tmp_path, capsys):
+    from agents import bench
+    from agents.policy import CoTDiffusionPolicy
+
+    CoTDiffusionPolicy(tiny(dataset)).save_pretrained(tmp_path / "policy")
+    results = bench.main(["grounding", "--run", str(tmp_path / "policy"), "--data", str(dataset.files[0].path)])
+    (summary,) = results.values()
+    assert summary["samples"] == len(dataset) and 0 <= summary["source_hit"] <= 1 and 0 < summary["source_chance"] < 1
+    assert "PickInOrderThenRestore-v1" in capsys.readouterr().out
