@@ -256,6 +256,9 @@ class AlignmentModel(nn.Module):
         -> what moves from x_{i-1} to x_i, not done; (x_i, i drawn) -> what moves from x_i to
         x_{i+1}, done at the last step (no map target there)."""
         g = self.grounding
+        if "objects" not in batch:
+            raise KeyError("the grounding module's targets need the batch's 'objects' (the dataset's object table "
+                           "of each sample); set grounding.enabled=false to pre-train without it")
         v = g.cfg.top_view_index
         slots = prompt_slots(list(batch["prompt"]), g.cfg, t["x0"].device)
         objects = list(batch["objects"]) * 2

@@ -95,7 +95,8 @@ def test_config_json_round_trip_and_unknown_keys(tmp_path):
     paper = preset_configs("paper")
     assert set(paper) == set(PART_CONFIGS)
     assert (paper["object_encoder"].vit_layers, paper["object_encoder"].vit_heads) == (4, 24)
-    assert {c.embed_dim for c in paper.values()} == {768}
+    assert {c.embed_dim for c in paper.values() if hasattr(c, "embed_dim")} == {768}
+    assert not paper["grounding"].enabled  # the paper's method has no grounding module
 
 
 # ------------------------------------------------------------------------------ tokenizer
@@ -307,9 +308,9 @@ def test_blind_mask_loss_is_the_best_sample_blind_map():
 
 
 def test_z_spread_is_zero_when_z_align_ignores_the_sample(model):
-    batch = pretraining_batch(with_objects=False)
-    collapsed = AlignmentModel(preset_configs("cpu-tiny")).eval()
-    collapsed.load_state_dict(model.state_dict())
+    batch = pretraining_batch(with_objects=False)  # no object table: the grounding module (needs it) is off
+    torch.manual_seed(0)
+    collapsed = AlignmentModel(preset_configs("cpu-tiny", {"grounding": {"enabled": False}})).eval()
     with torch.no_grad():
         assert collapsed(batch)[1]["z_spread"] > 0.01
         collapsed.alignment.align.norm.weight.zero_()  # z_align = the LayerNorm's bias, whatever the input

@@ -7,6 +7,7 @@ import json
 import os
 
 import pytest
+from safetensors.torch import save_file
 
 from agents import train
 from agents.methods import METHODS, get_method
@@ -27,11 +28,12 @@ def test_the_registered_methods_are_trains_choices():
 
 
 def fake_run(root, name: str, manifest: dict | None, mtime: float):
-    """A run directory with (empty) policy files, as far as finding and naming runs looks."""
+    """A run directory with (empty but readable) policy files, as far as finding and naming runs looks."""
     run = root / name
     (run / "policy").mkdir(parents=True)
+    (run / "policy" / "config.json").write_text("{}")
+    save_file({}, str(run / "policy" / "model.safetensors"))
     for file in ("config.json", "model.safetensors"):
-        (run / "policy" / file).write_text("")
         os.utime(run / "policy" / file, (mtime, mtime))
     if manifest is not None:
         (run / "data.json").write_text(json.dumps(manifest))

@@ -110,7 +110,7 @@ def test_configs_refuse_unknown_keys_and_bad_values():
 
 def test_optimizer_decays_only_matrices_and_warms_up():
     cfg = OptimConfig(lr=1e-3, warmup_steps=4, weight_decay=0.01)
-    planner = VisualPlanner(PlannerConfig.from_preset("cpu-tiny"))
+    planner = VisualPlanner(PlannerConfig.from_preset("cpu-tiny", grounding_maps=False))
     optimizer = make_optimizer(planner, cfg)
     decay, no_decay = optimizer.param_groups
     assert decay["weight_decay"] == 0.01 and no_decay["weight_decay"] == 0.0
@@ -142,7 +142,7 @@ def test_images_stack_views_as_channels_and_round_trip():
 
 
 def test_condition_drop_uses_the_learned_null_token():
-    cfg = PlannerConfig.from_preset("cpu-tiny")
+    cfg = PlannerConfig.from_preset("cpu-tiny", grounding_maps=False)
     planner = VisualPlanner(cfg)
     tokens, mask = condition(cfg, 2)
     assert tokens.shape == (2, L_TOKENS + 1, cfg.embed_dim) and mask[:, -1].all()  # z_align is last, attended
@@ -153,7 +153,7 @@ def test_condition_drop_uses_the_learned_null_token():
 
 
 def test_planner_loss_falls_in_both_directions():
-    cfg = PlannerConfig.from_preset("cpu-tiny")
+    cfg = PlannerConfig.from_preset("cpu-tiny", grounding_maps=False)
     torch.manual_seed(0)
     planner = VisualPlanner(cfg)
     x_prev, x_cur = scene(32, 2, 2, 10), scene(32, 18, 20, 10)
@@ -169,7 +169,7 @@ def test_planner_loss_falls_in_both_directions():
 
 
 def test_forward_and_backward_directions_are_told_apart():
-    cfg = PlannerConfig.from_preset("cpu-tiny")
+    cfg = PlannerConfig.from_preset("cpu-tiny", grounding_maps=False)
     planner = VisualPlanner(cfg)
     with torch.no_grad():
         planner.unet.class_embedding.weight[1].add_(1.0)
@@ -188,7 +188,7 @@ def test_forward_and_backward_directions_are_told_apart():
 def test_samplers_recover_the_target_from_an_exact_model(sampler, prediction_type, target_kind):
     """With the exact model of a one-image data set, the loop (timesteps, scaling, step) lands on it;
     a residual-target planner lands on x_cond + the change."""
-    cfg = PlannerConfig.from_preset("cpu-tiny", prediction_type=prediction_type, target=target_kind)
+    cfg = PlannerConfig.from_preset("cpu-tiny", grounding_maps=False, prediction_type=prediction_type, target=target_kind)
     planner = VisualPlanner(cfg)
     target, x_cond = random_images(1, 32), random_images(1, 32, seed=1)
     x0 = planner.to_target(images_to_model(target), images_to_model(x_cond))
@@ -209,7 +209,7 @@ def test_samplers_recover_the_target_from_an_exact_model(sampler, prediction_typ
 
 @pytest.mark.parametrize("sampler", SAMPLERS.names())
 def test_samplers_return_uint8_images_deterministically(sampler):
-    cfg = PlannerConfig.from_preset("cpu-tiny")
+    cfg = PlannerConfig.from_preset("cpu-tiny", grounding_maps=False)
     planner = VisualPlanner(cfg).eval()
     x_cond = random_images(2, 32)
     tokens, mask = condition(cfg, 2)
@@ -225,7 +225,7 @@ def test_samplers_return_uint8_images_deterministically(sampler):
 
 
 def test_guidance_scale_one_is_the_conditional_model():
-    cfg = PlannerConfig.from_preset("cpu-tiny")
+    cfg = PlannerConfig.from_preset("cpu-tiny", grounding_maps=False)
     planner = VisualPlanner(cfg).eval()
     x_cond = random_images(2, 32)
     tokens, mask = condition(cfg, 2)
@@ -264,7 +264,7 @@ def overfit_one_pair(size: int, steps: int, prediction_type: str, samplers: dict
     sampler (name: steps); return {sampler: (MSE(sample, x_i), MSE(x_{i-1}, x_i))}."""
     side = size * 3 // 8
     x_prev, x_cur = scene(size, 1, 1, side), scene(size, size - side - 1, size - side - 1, side)
-    cfg = PlannerConfig.from_preset("cpu-tiny", image_size=size, prediction_type=prediction_type, target=target,
+    cfg = PlannerConfig.from_preset("cpu-tiny", grounding_maps=False, image_size=size, prediction_type=prediction_type, target=target,
                                     optim=dict(lr=3e-3, warmup_steps=10, total_steps=steps, batch_size=16))
     torch.manual_seed(0)
     planner = VisualPlanner(cfg)
@@ -301,10 +301,10 @@ def test_change_weight_weights_the_pixels_that_change(monkeypatch):
     """`change_weight` w: the moved square's old and new pixels (both views) weigh 1 + w, the rest 1;
     with a model that predicts r = 0 the loss is the weighted mean of r^2."""
     x_prev, x_next = scene(32, 4, 4, 5), scene(32, 18, 20, 5)
-    tokens, mask = condition(PlannerConfig.from_preset("cpu-tiny"), 1)
+    tokens, mask = condition(PlannerConfig.from_preset("cpu-tiny", grounding_maps=False), 1)
     losses = {}
     for w in (0.0, 9.0):
-        cfg = PlannerConfig.from_preset("cpu-tiny", prediction_type="sample", target="residual", change_weight=w)
+        cfg = PlannerConfig.from_preset("cpu-tiny", grounding_maps=False, prediction_type="sample", target="residual", change_weight=w)
         model = VisualPlanner(cfg)
         monkeypatch.setattr(model, "predict", lambda x_t, *rest: torch.zeros_like(x_t))
         losses[w], info = model(x_prev, x_next, tokens, mask, torch.zeros(1, dtype=torch.long))
@@ -319,11 +319,11 @@ def test_change_weight_weights_the_pixels_that_change(monkeypatch):
     assert losses[9.0].item() == pytest.approx((weights * residual_sq).sum().item() / weights.sum().item(), rel=1e-5)
     assert losses[9.0] > 5 * losses[0.0]
     with pytest.raises(ValueError, match="change_weight"):
-        PlannerConfig.from_preset("cpu-tiny", change_weight=-1.0)
+        PlannerConfig.from_preset("cpu-tiny", grounding_maps=False, change_weight=-1.0)
 
 
 def test_change_weight_falls_geometrically_over_the_stage_when_scheduled():
-    planner = VisualPlanner(PlannerConfig.from_preset("cpu-tiny", change_weight=100.0, change_weight_end=2.0))
+    planner = VisualPlanner(PlannerConfig.from_preset("cpu-tiny", grounding_maps=False, change_weight=100.0, change_weight_end=2.0))
     weights = []
     for progress in (0.0, 0.5, 1.0, 2.0):
         planner.training_progress = progress
@@ -333,19 +333,19 @@ def test_change_weight_falls_geometrically_over_the_stage_when_scheduled():
     x_prev, x_next = scene(32, 4, 4, 5), scene(32, 18, 20, 5)
     assert planner.change_weights(images_to_model(x_next), images_to_model(x_prev)).unique().tolist() == \
         pytest.approx([1.0, 1.0 + math.sqrt(200.0)])
-    assert VisualPlanner(PlannerConfig.from_preset("cpu-tiny", change_weight=9.0)).change_weight_now() == 9.0
+    assert VisualPlanner(PlannerConfig.from_preset("cpu-tiny", grounding_maps=False, change_weight=9.0)).change_weight_now() == 9.0
     with pytest.raises(ValueError, match="change_weight_end"):
-        PlannerConfig.from_preset("cpu-tiny", change_weight=0.0, change_weight_end=2.0)
+        PlannerConfig.from_preset("cpu-tiny", grounding_maps=False, change_weight=0.0, change_weight_end=2.0)
 
 
 def test_zero_init_output_starts_as_the_copy_baseline_and_still_learns():
     """`zero_init_output`: an untrained residual planner samples x_(i-1) exactly; one AdamW step
     moves it off zero (the last convolution gets a gradient), and training then beats the copy."""
     x_prev, x_next = scene(16, 1, 1, 6), scene(16, 9, 9, 6)
-    tokens, mask = condition(PlannerConfig.from_preset("cpu-tiny"), 1)
+    tokens, mask = condition(PlannerConfig.from_preset("cpu-tiny", grounding_maps=False), 1)
     outputs = {}
     for zero_init in (False, True):
-        cfg = PlannerConfig.from_preset("cpu-tiny", image_size=16, prediction_type="sample", target="residual",
+        cfg = PlannerConfig.from_preset("cpu-tiny", grounding_maps=False, image_size=16, prediction_type="sample", target="residual",
                                         zero_init_output=zero_init)
         torch.manual_seed(0)
         outputs[zero_init] = sample(VisualPlanner(cfg), x_prev, tokens, mask, sampler="ddim", steps=4,
@@ -383,7 +383,7 @@ def test_overfit_one_pair_epsilon():
 
 
 def test_planner_save_load_gives_identical_outputs(tmp_path):
-    cfg = PlannerConfig.from_preset("cpu-tiny")
+    cfg = PlannerConfig.from_preset("cpu-tiny", grounding_maps=False)
     planner = VisualPlanner(cfg).eval()
     with torch.no_grad():
         planner.null_token.add_(0.5)
@@ -538,7 +538,7 @@ def test_low_level_end_effector_changes_the_action():
 
 
 def test_ema_warms_up_and_tracks_the_weights():
-    cfg = PlannerConfig.from_preset("cpu-tiny")
+    cfg = PlannerConfig.from_preset("cpu-tiny", grounding_maps=False)
     planner = VisualPlanner(cfg)
     ema = make_ema(planner, decay=cfg.optim.ema_decay)
     ema.update_parameters(planner)  # the first update copies

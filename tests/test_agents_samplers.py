@@ -38,8 +38,9 @@ def subgoals(policy: CoTDiffusionPolicy) -> dict[str, torch.Tensor]:
     prompt = torch.randn(1, 5, cfg.planner.embed_dim, generator=g)
     cond, mask = planner_condition(prompt, torch.ones(1, 5, dtype=torch.bool), torch.randn(1, cfg.planner.embed_dim,
                                                                                              generator=g))
+    spatial = torch.rand(1, 2, cfg.data.image_size, cfg.data.image_size, generator=g)  # grounding maps
     return {name: policy.subgoal(rgb, cond, mask, generator=torch.Generator().manual_seed(2), sampler=name,
-                                 steps=STEPS) for name in samplers.SAMPLERS}
+                                 steps=STEPS, spatial=spatial) for name in samplers.SAMPLERS}
 
 
 def changed_code_defaults(monkeypatch):
