@@ -711,8 +711,10 @@ class InferenceConfig(ConfigBase):
     first scene equals the last, x_0 = x_K, so done is ambiguous there), or after `max_subgoals`
     subgoals (None: no limit). `done_from` says which head gives the done probability: the
     progress head on z_align (the paper) or the grounding module, which also knows how many
-    subgoals were drawn (`agents.grounding`; needs `grounding.enabled`). `seed` seeds the sampling
-    noise at every `reset`."""
+    subgoals were drawn (`agents.grounding`; needs `grounding.enabled`). `count_reached_only`: the
+    count the grounding module sees leaves out the subgoals after which the top view did not
+    change (a primitive that was not executed), so that the step is drawn again rather than
+    skipped. `seed` seeds the sampling noise at every `reset`."""
 
     part: ClassVar[str] = "inference"
     sampler: str = "ddim"
@@ -722,6 +724,7 @@ class InferenceConfig(ConfigBase):
     min_subgoals: int = 1
     max_subgoals: int | None = None
     done_from: str = "progress_head"
+    count_reached_only: bool = False
     seed: int = 0
 
     def validate(self):
@@ -839,7 +842,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             mlp_hidden=256, dp_hidden=256, dp_layers=4, dp_prediction_type="sample",
             optim=dict(lr=1e-3, warmup_steps=50, total_steps=50_000, batch_size=16),
         ),
-        "inference": {"sampler": "dpm++", "sampling_steps": 5, "done_from": "grounding"},
+        "inference": {"sampler": "dpm++", "sampling_steps": 5, "done_from": "grounding", "count_reached_only": True},
     }),
     # The dataclass defaults are the paper's values. Note: §C.2's counts at width 768 (2 fusion
     # modules x 3 blocks, 2 cross-attention modules x 3 blocks) give a ~99M-parameter alignment

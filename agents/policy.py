@@ -60,6 +60,7 @@ from agents.grounding import planner_maps, prompt_slots
 from agents.low_level import LowLevelPolicy
 from agents.planner import VisualPlanner, forward_backward_batch, planner_condition
 from agents.sampling import sample
+from cotd_maniskill.residual import rgb_changed
 
 STAGES = ("align", "planner", "low-level")
 #: The config part that holds each stage's optimiser (`<part>.optim`).
@@ -75,6 +76,8 @@ WEIGHTS_NAME = "model.safetensors"
 TOKENIZER_DIR = "tokenizer"
 NORMALIZER_NAME = "normalizer.json"
 SAMPLERS_NAME = "samplers.json"
+#: Changed top-view pixels that tell an executed primitive from one that moved nothing.
+REACHED_MIN_PIXELS = 4
 
 
 def check_stage(stage: str) -> str:
@@ -191,7 +194,7 @@ class CoTDiffusionPolicy(nn.Module):
         with torch.no_grad():
             prompt_tokens, prompt_mask = self.alignment.encoder.encode_prompt([prompt])
         self._loop = {"prompt": prompt, "prompt_tokens": prompt_tokens, "prompt_mask": prompt_mask, "obs0": None,
-                      "rgb0": None, "generator": generator, "subgoals": 0}
+                      "rgb0": None, "generator": generator, "subgoals": 0, "reached": 0, "last_rgb": None}
         self.last_subgoal, self.last_info = None, {}
         if obs is not None:
             o = self._observation(obs)
@@ -255,14 +258,18 @@ class CoTDiffusionPolicy(nn.Module):
         z = self.alignment.alignment(obs0, obs0_mask, tokens, mask, loop["prompt_tokens"], loop["prompt_mask"])
         done_logit, progress = self.alignment.progress_head(z)
         spatial = None
+        if loop["last_rgb"] is not None and (not cfg.inference.count_reached_only
+                                             or self._top_view_changed(loop["last_rgb"], o["rgb"])):
+            loop["reached"] += 1
         if self.alignment.grounding is not None:
-            spatial, grounded = self.grounding_maps(loop["rgb0"], o["rgb"], torch.tensor([loop["subgoals"]]),
+            spatial, grounded = self.grounding_maps(loop["rgb0"], o["rgb"], torch.tensor([loop["reached"]]),
                                                     [loop["prompt"]])
             if cfg.inference.done_from == "grounding":
                 done_logit = grounded["done"]
             spatial = spatial if cfg.planner.grounding_maps else None
         done_prob = torch.sigmoid(done_logit).item()
-        self.last_info = {"done_prob": done_prob, "progress": progress.item(), "subgoals": loop["subgoals"]}
+        self.last_info = {"done_prob": done_prob, "progress": progress.item(), "subgoals": loop["subgoals"],
+                          "reached": loop["reached"]}
         limit = cfg.inference.max_subgoals
         says_done = done_prob >= cfg.inference.done_threshold and loop["subgoals"] >= cfg.inference.min_subgoals
         if says_done or (limit is not None and loop["subgoals"] >= limit):
@@ -272,9 +279,16 @@ class CoTDiffusionPolicy(nn.Module):
         subgoal = self.subgoal(o["rgb"], cond, cond_mask, generator=loop["generator"], spatial=spatial)
         action = self.low_level.act(o["rgb"], subgoal, o["end_effector"], generator=loop["generator"])
         loop["subgoals"] += 1
+        loop["last_rgb"] = o["rgb"]
         self.last_subgoal = subgoal[0]
         self.last_info.update(done=False, subgoals=loop["subgoals"])
         return action[0].float().cpu().numpy()
+
+    def _top_view_changed(self, before: torch.Tensor, after: torch.Tensor) -> bool:
+        """Whether the top view changed between two observations (the dataset's changed-pixel rule,
+        at least `REACHED_MIN_PIXELS` pixels): the last primitive moved something."""
+        v = self.cfg.grounding.top_view_index
+        return int(rgb_changed(before[:, v], after[:, v]).sum()) >= REACHED_MIN_PIXELS
 
     @torch.no_grad()
     def subgoal(self, rgb: torch.Tensor, cond: torch.Tensor, cond_mask: torch.Tensor,

@@ -65,6 +65,14 @@ def build_parser():
 def _cell(row: dict) -> str:
     if not row["episodes"]:
         return "n/a"
+    if row["errors"] == row["episodes"]:  # nothing was measured: never a 0 % that reads as a result
+        return f"error ({row['errors']}/{row['episodes']})"
+    if row["errors"]:
+        return f"{_rate(row)} ({row['errors']}/{row['episodes']} errored)"
+    return _rate(row)
+
+
+def _rate(row: dict) -> str:
     s = f"{cc.fmt_pct(row['success'])} ± {cc.fmt_pct(row['std'])}"
     if row["std_over"] == "runs":
         return f"{s} ({row['runs']} runs) [{cc.fmt_pct(row['wilson_low'], 0)}, {cc.fmt_pct(row['wilson_high'], 0)}]"

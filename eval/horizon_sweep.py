@@ -230,8 +230,12 @@ def sweep_task(args, task: str, settings: list[tuple[str, str, int | None]], pol
     print(f"{task}, level {level}:")
     print(f"{'policy':32s} {size_name:>22s} {'horizon':>8s} {'success':>8s} {'± err':>7s}  episodes")
     for r in rows:
+        if r["errors"] == r["episodes"]:  # nothing was measured: never a 0 that reads as a result
+            print(f"{r['policy']:32s} {r['size']:22d} {'':8s} {'error':>8s} {'':7s}  {r['errors']}/{r['episodes']} errored")
+            continue
         print(f"{r['policy']:32s} {r['size']:22d} {r['horizon']:8.2f} {r['success']:8.3f} {r['err']:7.3f}  "
-              f"{r['episodes']}" + (f" ({r['runs']} runs)" if r["runs"] > 1 else ""))
+              f"{r['episodes']}" + (f" ({r['runs']} runs)" if r["runs"] > 1 else "")
+              + (f" ({r['errors']} errored)" if r["errors"] else ""))
     for k, v in paths.items():
         print(f"{k}: {v}")
     return {"rows": rows, "records": records, "paths": paths}

@@ -132,3 +132,27 @@ def test_the_grounding_benchmark_prints_held_out_hit_rates(dataset, tmp_path, ca
     (summary,) = results.values()
     assert summary["samples"] == len(dataset) and 0 <= summary["source_hit"] <= 1 and 0 < summary["source_chance"] < 1
     assert "PickInOrderThenRestore-v1" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("reached_only", [True, False])
+def test_a_subgoal_after_which_nothing_changed_is_not_counted_as_reached(dataset, reached_only):
+    from agents.policy import CoTDiffusionPolicy
+
+    policy = CoTDiffusionPolicy(tiny(dataset, **{"inference.count_reached_only": reached_only,
+                                                 "inference.max_subgoals": 5}))
+    policy.low_level.normalizer.fit(dataset.actions())
+    with torch.no_grad():
+        policy.alignment.grounding.done_out[-1].bias[0] = -50.0  # never done
+    sample = dataset[0]
+
+    def obs(key: str, seg: str) -> dict:
+        return {"rgb": sample[key], "segmentation": sample[seg], "end_effector": int(sample["end_effector"]),
+                "objects": sample["objects"]}
+
+    policy.reset(sample["prompt"], obs("x0", "seg0"))
+    reached = []
+    for key, seg in (("x_prev", "seg_prev"), ("x_prev", "seg_prev"), ("x_cur", "seg_cur")):
+        assert policy.act(obs(key, seg)) is not None
+        reached.append(policy.last_info["reached"])
+    # the second observation equals the first: its primitive moved nothing
+    assert reached == ([0, 0, 1] if reached_only else [0, 1, 2])

@@ -58,6 +58,14 @@ def test_aggregate_one_policy_is_over_episodes():
     assert row["executed"] == 1.0
 
 
+def test_a_cell_whose_episodes_all_errored_reads_as_an_error_not_a_rate():
+    records = [rec("broken", False, primitives=None, seed=i, error="SafetensorError: invalid header") for i in range(4)]
+    records += [rec("some", i < 2, seed=i) for i in range(3)] + [rec("some", False, primitives=None, seed=3, error="x")]
+    cells = {row["policy"]: benchmark._cell(row) for row in cc.aggregate(records)}
+    assert cells["broken"] == "error (4/4)"
+    assert cells["some"].startswith("50.0 ± 50.0") and cells["some"].endswith("(1/4 errored)")
+
+
 def test_aggregate_executed_share_is_over_primitives():
     records = [{**rec("p", True, primitives=4), "executed": 3}, {**rec("p", False, primitives=2, seed=1), "executed": 0},
                rec("p", False, primitives=None, seed=2, error="boom")]
