@@ -15,8 +15,8 @@ Every step resumes: a rerun skips the demonstrations, training and episodes alre
 an interrupted `make demo` continues where it stopped. The defaults are sized to finish in a
 few minutes on a 2-core machine; they show that every part works end to end, not what the
 method reaches: a cpu-tiny model trained for a few hundred steps on two dozen episodes at 32 px
-solves nothing in the closed loop, its low-level head on the oracle's subgoals solves about half
-(2 of 4 episodes at each size in one run here), and the oracle ceiling line is at 1. For real numbers: docs/results.md (the full-scale commands:
+solves nothing in the closed loop, its low-level head on the oracle's subgoals solves some
+(1-2 of 4 episodes per size in runs here), and the oracle ceiling line is at 1. For real numbers: docs/results.md (the full-scale commands:
 README.md#commands).
 
     python -m eval.pipeline                         # the default: reasoning, sizes 1 2 3, cpu-tiny
