@@ -92,6 +92,7 @@ from cotd_maniskill.demo_format import DemoFileError
 from cotd_maniskill.inspect import scan
 from cotd_maniskill.top_view import top_metres_per_pixel
 from eval.media import label_font, view_tile
+from eval.policies import PolicyError, check_checkpoint
 from eval.image_metrics import CLIPScorer, InceptionFeatures, fid, mse, psnr, ssim
 
 DEFAULT_SAMPLERS = ("ddim:50", "ddim:10", "dpm++:10", "dpm++:20")
@@ -295,11 +296,13 @@ class Setup:
 def prepare(policy_dir, data: Sequence[str], k: int, settings: Sequence[SamplerSetting], seed: int | None = None,
             device: str = "cpu", fid_weights=None, clip=None) -> Setup:
     """Load and check everything before the first subgoal: the policy (`from_pretrained`'s error
-    if it is not a checkpoint), the data (DataMismatchError if not the policy's size / views) and
+    if it is not a checkpoint, `PolicyError` naming a damaged config or weights file), the data (DataMismatchError if not the policy's size / views) and
     the optional FID / CLIP models."""
     if k <= 0:
         raise ValueError(f"k must be > 0, got {k}")
     inception = InceptionFeatures(fid_weights, device) if fid_weights is not None else None
+    if (Path(policy_dir) / "config.json").is_file():
+        check_checkpoint(Path(policy_dir))  # a damaged file is named before anything is sampled
     policy = CoTDiffusionPolicy.from_pretrained(policy_dir, device=device)
     policy.eval()
     cfg = policy.cfg
@@ -566,7 +569,7 @@ def main(argv=None) -> list[dict[str, Any]]:
     try:
         setup = prepare(args.policy, args.data, args.samples, args.samplers, args.seed, args.device,
                         args.fid_weights, args.clip)
-    except (FileNotFoundError, DemoFileError, DataMismatchError) as err:
+    except (FileNotFoundError, DemoFileError, DataMismatchError, PolicyError) as err:
         parser.exit(1, f"error: {err}\n")
     rows, facts, sheet = evaluate(setup, progress=not args.no_progress)
     paths = write_outputs(args.out, rows, facts, sheet)

@@ -238,6 +238,20 @@ def test_not_a_checkpoint(trained, tmp_path, capsys):
     assert "not a CoTDiffusionPolicy checkpoint" in capsys.readouterr().err
 
 
+def test_a_damaged_checkpoint_is_named(trained, tmp_path, capsys):
+    import shutil
+
+    data, policy = trained
+    broken = tmp_path / "policy"
+    shutil.copytree(policy, broken)
+    weights = broken / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:64])
+    with pytest.raises(SystemExit) as err:
+        sq.main(["--policy", str(broken), "--data", str(data), "--out", str(tmp_path / "out")])
+    assert err.value.code == 1
+    assert f"{weights}: damaged weights file" in capsys.readouterr().err
+
+
 def test_mismatched_resolution(trained, tmp_path, capsys):
     data, policy = trained
     other = tmp_path / "demos16"
