@@ -108,6 +108,7 @@ class CoTDiffusionPolicy(nn.Module):
         # parameters frozen by the config (e.g. a pretrained T5 with freeze_text_encoder) stay frozen
         self._frozen = {name for name, p in self.named_parameters() if not p.requires_grad}
         self._loop: dict[str, Any] | None = None
+        self._warned_words: set[tuple[str, ...]] = set()  # sets of unknown prompt words already warned about
         self.last_subgoal: torch.Tensor | None = None
         self.last_info: dict[str, float] = {}
 
@@ -206,9 +207,8 @@ class CoTDiffusionPolicy(nn.Module):
         vocab = self.alignment.encoder.prompt.tokenizer.get_vocab()
         text = " ".join(piece for kind, piece in prompt.get("segments", ()) if kind == "text")
         unknown = sorted({w for w in re.findall(r"[A-Za-z]+", text) if f"\u2581{w}" not in vocab})
-        warned = self.__dict__.setdefault("_warned_words", set())
-        if unknown and tuple(unknown) not in warned:
-            warned.add(tuple(unknown))
+        if unknown and tuple(unknown) not in self._warned_words:
+            self._warned_words.add(tuple(unknown))
             warnings.warn(f"prompt words this policy's tokenizer never saw in training: {unknown} (a task or "
                           f"wording it was not trained on; they are read as sub-word pieces)", stacklevel=3)
 
