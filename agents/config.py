@@ -676,6 +676,9 @@ class LowLevelConfig(ConfigBase):
                                   f"angle_dims (2, 5); got {self.action_dim}, {self.angle_dims}")
 
 
+TASK_MIXES = ("proportional", "equal")
+
+
 @dataclass
 class DataConfig(ConfigBase):
     """What the model expects of the data (`cotd_maniskill.dataset.KeyframeDataset`): the cameras
@@ -683,15 +686,21 @@ class DataConfig(ConfigBase):
     part's `num_views` / `image_size` must agree with them. `residual_threshold` is the rgb change
     that counts as a residual in the mask decoder's targets: by default the changed-pixel rule's
     `cotd_maniskill.residual.RESIDUAL_THRESHOLD` (not imported: that module loads torch, and
-    configs load without it; a test checks the two agree)."""
+    configs load without it; a test checks the two agree). `task_mix`: how a demo set of several
+    tasks is drawn in training: "proportional" (each sample once per epoch, so a task's share of
+    the batches is its share of the samples) or "equal" (each task as often as the largest one,
+    the smaller ones' samples repeated)."""
 
     part: ClassVar[str] = "data"
     views: tuple[str, ...] = ("front", "top")
     image_size: int = 128
     residual_threshold: int = 8
+    task_mix: str = "proportional"
 
     def validate(self):
         self._positive("image_size")
+        if self.task_mix not in TASK_MIXES:
+            self._fail("task_mix", f"must be one of {list(TASK_MIXES)}, got {self.task_mix!r}")
         if not self.views or len(set(self.views)) != len(self.views):
             self._fail("views", f"must be distinct camera names, got {self.views!r}")
         if self.residual_threshold < 0:
@@ -828,7 +837,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
                       "optim": dict(lr=1e-3, warmup_steps=50, total_steps=10_000, batch_size=16)},
         "mask_decoder": {"channels": 128, "min_channels": 16},
         "progress_head": {"hidden": 128},
-        "grounding": {"enabled": True, "feature_channels": (8, 16), "channels": (16, 32, 64)},
+        "grounding": {"enabled": True, "channels": (16, 32, 64)},
         "planner": dict(
             block_out_channels=(32, 64, 128), attention_levels=(False, False, True),
             layers_per_block=1, cross_attention_dim=128, attention_heads=4, norm_num_groups=16,

@@ -105,43 +105,65 @@ class TrainError(RuntimeError):
 
 
 # ---------------------------------------------------------------------------------- data order
-def epoch_permutation(n: int, seed: int, stage: str, epoch: int) -> np.ndarray:
-    """The order of the n samples in one epoch of one stage: a permutation seeded by
-    (seed, stage, epoch) only, so any run (and any process) can rebuild it."""
+def epoch_permutation(n: int, seed: int, stage: str, epoch: int, groups: np.ndarray | None = None) -> np.ndarray:
+    """The order of the samples in one epoch of one stage, seeded by (seed, stage, epoch) only,
+    so any run (and any process) can rebuild it. Without `groups`: a permutation of the n
+    samples (each task keeps its share of the data). With `groups` (each sample's task, for
+    `data.task_mix="equal"`): every task contributes as many samples as the largest one, its
+    own samples each used once or more (whole reshuffled passes, then a random part of one)."""
     rng = np.random.default_rng([seed, STAGES.index(stage), epoch])
-    return rng.permutation(n)
+    if groups is None:
+        return rng.permutation(n)
+    members = [np.flatnonzero(groups == g) for g in np.unique(groups)]
+    size = max(len(m) for m in members)
+    drawn = []
+    for m in members:
+        passes = -(-size // len(m))
+        drawn.append(np.concatenate([rng.permutation(m) for _ in range(passes)])[:size])
+    return rng.permutation(np.concatenate(drawn))
+
+
+def epoch_length(n: int, groups: np.ndarray | None) -> int:
+    """How many samples one epoch of `epoch_permutation` holds."""
+    if groups is None:
+        return n
+    return len(np.unique(groups)) * int(np.bincount(groups).max())
 
 
 def advance(epoch: int, position: int, n: int, global_batch: int) -> tuple[int, int]:
-    """The data position after one global batch: the next epoch starts once the permutation is used up."""
+    """The data position after one global batch: the next epoch starts once the permutation
+    (of n entries, `epoch_length`) is used up."""
     position += global_batch
     return (epoch + 1, 0) if position >= n else (epoch, position)
 
 
 class ResumableBatches(Sampler):
     """An endless stream of batches from (epoch, position) on, epoch after epoch: global batches
-    of `batch_size * world` consecutive entries of each epoch's permutation (`epoch_permutation`),
-    of which process `rank` takes its slice; an epoch's last global batch may be shorter. The
-    training loop follows the position with `advance` (the loader's workers read ahead), so a
-    checkpoint stores where the next batch starts."""
+    of `batch_size * world` consecutive entries of each epoch's permutation (`epoch_permutation`,
+    over the n samples, weighted by task when `groups` is given), of which process `rank` takes
+    its slice; an epoch's last global batch may be shorter. The training loop follows the
+    position with `advance` (the loader's workers read ahead), so a checkpoint stores where the
+    next batch starts."""
 
     def __init__(self, n: int, batch_size: int, seed: int, stage: str, epoch: int = 0, position: int = 0,
-                 rank: int = 0, world: int = 1):
+                 rank: int = 0, world: int = 1, groups: np.ndarray | None = None):
         self.n, self.batch_size, self.seed, self.stage = n, batch_size, seed, stage
         self.epoch, self.position, self.rank, self.world = epoch, position, rank, world
+        self.groups = groups
+        self.epoch_length = epoch_length(n, groups)
 
     def __iter__(self):
         epoch, position, order = self.epoch, self.position, None
         glob_size = self.batch_size * self.world
         while True:
             if order is None:
-                order = epoch_permutation(self.n, self.seed, self.stage, epoch)
+                order = epoch_permutation(self.n, self.seed, self.stage, epoch, self.groups)
             glob = order[position:position + glob_size]
             mine = glob[self.rank * self.batch_size:(self.rank + 1) * self.batch_size]
             if len(mine) == 0:  # a short last global batch: this process repeats a sample, not nothing
                 mine = glob[-1:]
             yield [int(i) for i in mine]
-            new_epoch, position = advance(epoch, position, self.n, glob_size)
+            new_epoch, position = advance(epoch, position, self.epoch_length, glob_size)
             if new_epoch != epoch:
                 epoch, order = new_epoch, None
 
@@ -584,7 +606,9 @@ def train_stage(accelerator: Accelerator, args, cfg: CoTDiffusionConfig, policy:
                  "seed": args.seed, "world_size": world, "batch_size": batch_size}
         save_checkpoint(accelerator, run, accelerator.unwrap_model(model), state)
 
-    sampler = ResumableBatches(n, batch_size, args.seed, stage, epoch, position, rank, world)
+    # data.task_mix: "equal" weights the tasks of a mixed demo set alike, "proportional" by their samples
+    groups = dataset.sample_tasks()[1] if cfg.data.task_mix == "equal" else None
+    sampler = ResumableBatches(n, batch_size, args.seed, stage, epoch, position, rank, world, groups)
     # the loader draws its workers' base seed from its own generator, not from the global RNG that
     # the model's noise uses, so that making it anew on resume changes nothing
     # each stage reads only the images it uses (the low-level head: two, no prompt)
@@ -618,7 +642,7 @@ def train_stage(accelerator: Accelerator, args, cfg: CoTDiffusionConfig, policy:
         if stage == "planner":
             accelerator.unwrap_model(model).update_ema()
         step += 1
-        epoch, position = advance(epoch, position, n, batch_size * world)
+        epoch, position = advance(epoch, position, sampler.epoch_length, batch_size * world)
         this_batch = len(batch["index"]) * world
         samples += this_batch
         now = time.perf_counter()

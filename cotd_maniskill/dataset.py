@@ -322,6 +322,18 @@ class KeyframeDataset(Dataset):
     def num_episodes(self) -> int:
         return len(self._ep_k)
 
+    def sample_tasks(self) -> tuple[list[str], np.ndarray]:
+        """(the tasks in order of first appearance, each sample's index into them): what a
+        training loader needs to weight the tasks of a mixed demo set (`data.task_mix`)."""
+        names: list[str] = []
+        per_episode = []
+        for e in range(self.num_episodes):
+            task = self.files[self._ep_file[e]].task
+            if task not in names:
+                names.append(task)
+            per_episode.append(names.index(task))
+        return names, np.repeat(np.asarray(per_episode, dtype=np.int64), self._ep_k)
+
     def locate(self, index: int) -> tuple[str, str, int]:
         """(file, traj, step i) of sample `index`."""
         e, step = self._split(index)

@@ -97,6 +97,8 @@ def test_one_config_with_dotted_overrides_and_named_mismatches(dataset):
         parse_overrides(["planner.guidanc=3"])
     with pytest.raises(ValueError, match=r"planner.optim.lr='fast': not a valid float"):
         parse_overrides(["planner.optim.lr=fast"])
+    with pytest.raises(ValueError, match=r"task_mix.*\['proportional', 'equal'\].*'even'"):
+        CoTDiffusionConfig.from_preset("cpu-tiny", **{"data.task_mix": "even"})
     with pytest.raises(ValueError, match=r"embed_dim differs: .*planner\.embed_dim=64"):
         CoTDiffusionConfig.from_preset("cpu-tiny", **{"planner.embed_dim": 64})
     with pytest.raises(ValueError, match=r"image_size differs: data\.image_size=64, planner\.image_size=32"):

@@ -154,6 +154,36 @@ def test_seeds_by_task_and_level(dataset):
     assert dataset.seeds() == {"RearrangeThenRestore-v1": {"train": [0]}, "SweepWithoutExceeding-v1": {"train": [0, 1]}}
 
 
+def test_a_mixed_demo_set_keeps_every_tasks_share(dataset):
+    """The training loader over two tasks: "proportional" (`data.task_mix`) draws each sample
+    once per epoch, "equal" each task as often as the largest, every sample of the smaller used."""
+    from agents.train import ResumableBatches
+
+    names, task_of = dataset.sample_tasks()
+    assert names == ["RearrangeThenRestore-v1", "SweepWithoutExceeding-v1"]
+    counts = np.bincount(task_of)
+    assert len(task_of) == len(dataset) and counts.min() > 0 and counts[0] != counts[1]
+    for groups in (None, task_of):
+        batches = ResumableBatches(len(dataset), 2, seed=0, stage="align", groups=groups)
+        stream = iter(batches)
+        epoch = np.concatenate([next(stream) for _ in range(-(-batches.epoch_length // 2))])
+        assert len(epoch) == batches.epoch_length
+        drawn = np.bincount(task_of[epoch], minlength=2)
+        if groups is None:
+            assert sorted(epoch) == list(range(len(dataset))) and list(drawn) == list(counts)
+        else:
+            assert list(drawn) == [counts.max()] * 2 and set(epoch) == set(range(len(dataset)))
+
+
+def test_mixed_resolutions_or_missing_views_are_refused_naming_the_files(demos, tmp_path):
+    gen_demos(["--task", "constraints", "--num-episodes", "1", "--obs-res", "16", "--out", str(tmp_path / "small")])
+    small = demo_files(tmp_path / "small")[0]
+    with pytest.raises(DemoFileError, match=rf"{small.name}.*16 px.*{RES} px.*one resolution"):
+        KeyframeDataset([demos["sweep"], tmp_path / "small"])
+    with pytest.raises(DemoFileError, match=r"has views \['front', 'top'\], asked for \['front', 'wrist'\]"):
+        KeyframeDataset(demos["sweep"], views=("front", "wrist"))
+
+
 def test_prompt_segments():
     assert prompt_segments("Sweep {quantifier} {object} into {bounds}.", {"quantifier": "all"}) == [
         ("text", "Sweep all "), ("image", "object"), ("text", " into "), ("image", "bounds"), ("text", ".")]
