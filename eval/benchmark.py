@@ -114,6 +114,7 @@ def write_csv(path: Path, rows: list[dict]) -> None:
         w = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
         w.writeheader()
         for r in rows:
+            r = cc.json_safe(r)  # NaN (nothing measured) as an empty field
             w.writerow({**r, "size": "" if r["size"] is None else r["size"], "labels": ";".join(r["labels"])})
 
 

@@ -267,6 +267,9 @@ def aggregate(records: Sequence[Mapping[str, Any]], groups: Mapping[str, str] | 
                    episodes_per_min_per_worker=60.0 / float(np.mean(secs)) if secs and np.mean(secs) > 0
                    else float("nan"),
                    errors=sum(r.get("error") is not None for r in recs))
+        if row["errors"] == len(recs):  # nothing was measured: no rate, not a 0 % that reads as one
+            row.update({k: float("nan") for k in ("success", "std", "se", "wilson_low", "wilson_high")},
+                       successes=None)
         rows.append(row)
     return rows
 

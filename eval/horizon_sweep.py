@@ -218,7 +218,7 @@ def sweep_task(args, task: str, settings: list[tuple[str, str, int | None]], pol
     with open(paths["csv"], "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
         w.writeheader()
-        for r in rows:
+        for r in map(cc.json_safe, rows):  # NaN (nothing measured) as an empty field
             w.writerow({**r, "labels": ";".join(r["labels"])})
     size_name = tasks.TASKS[task].SIZE_NAME
     paths["json"].write_text(json.dumps(cc.json_safe({

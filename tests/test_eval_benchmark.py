@@ -64,6 +64,11 @@ def test_a_cell_whose_episodes_all_errored_reads_as_an_error_not_a_rate():
     cells = {row["policy"]: benchmark._cell(row) for row in cc.aggregate(records)}
     assert cells["broken"] == "error (4/4)"
     assert cells["some"].startswith("50.0 ± 50.0") and cells["some"].endswith("(1/4 errored)")
+    rows = {row["policy"]: cc.json_safe(row) for row in cc.aggregate(records)}
+    # the machine-readable rows carry no rate either (null in JSON, empty in CSV)
+    assert rows["broken"]["success"] is None and rows["broken"]["successes"] is None
+    assert rows["broken"]["wilson_low"] is None and rows["broken"]["errors"] == 4
+    assert rows["some"]["success"] == 0.5
 
 
 def test_aggregate_executed_share_is_over_primitives():
