@@ -124,9 +124,10 @@ def _prompt_parts(prompt: Prompt) -> tuple[list, Mapping]:
 
 class PromptEncoder(nn.Module):
     """`forward(prompts) -> (tokens (B, L, embed_dim), mask (B, L) bool)`: the encoded
-    multimodal prompt (see the module docstring). Loads nothing over the network."""
+    multimodal prompt (see the module docstring). Loads nothing over the network.
+    `object_encoder=None` makes a text-only encoder (a prompt image segment is refused)."""
 
-    def __init__(self, cfg: PromptEncoderConfig, object_encoder: ObjectEncoder):
+    def __init__(self, cfg: PromptEncoderConfig, object_encoder: ObjectEncoder | None):
         super().__init__()
         self.cfg = cfg
         self.object_encoder = object_encoder
@@ -149,7 +150,8 @@ class PromptEncoder(nn.Module):
         d_model = self.t5.config.d_model
         if cfg.freeze_text_encoder:
             self.t5.requires_grad_(False)
-        self.adapter = mlp([object_encoder.cfg.embed_dim, cfg.adapter_hidden, d_model])
+        self.adapter = None if object_encoder is None else mlp([object_encoder.cfg.embed_dim, cfg.adapter_hidden,
+                                                                 d_model])
         self.out = nn.Identity() if d_model == cfg.embed_dim else nn.Linear(d_model, cfg.embed_dim)
 
     @staticmethod
@@ -167,8 +169,12 @@ class PromptEncoder(nn.Module):
             self.t5.eval()  # a frozen encoder keeps its dropout off
         return self
 
+    @property
+    def device(self) -> torch.device:
+        return self.t5.get_input_embeddings().weight.device
+
     def forward(self, prompts: Sequence[Prompt]) -> tuple[torch.Tensor, torch.Tensor]:
-        device = self.object_encoder.device
+        device = self.device
         parsed = [_prompt_parts(p) for p in prompts]
         # text pieces -> token ids (one batched tokenizer call)
         texts = [piece.strip() for segs, _ in parsed for kind, piece in segs if kind == "text"]
@@ -178,6 +184,8 @@ class PromptEncoder(nn.Module):
         for segs, assets in parsed:
             for kind, name in segs:
                 if kind == "image":
+                    if self.object_encoder is None:
+                        raise ValueError(f"a text-only prompt encoder was given the prompt image {{{name}}}")
                     objs = self._asset_objects(assets, name)
                     found.append(objs)
                     counts.append(len(objs))

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import torch
 
+from agents.baselines import susie
 from agents.config import CoTDiffusionConfig, ConfigBase
 from agents.policy import STAGES, CoTDiffusionPolicy
 from agents.registry import Registry
@@ -43,6 +44,8 @@ class Method:
 
 METHODS.register("cotd")(Method("CoTDiffusion: alignment, visual planner, low-level head", CoTDiffusionPolicy,
                                 CoTDiffusionConfig, STAGES))
+METHODS.register("susie")(Method("SuSIE: subgoal images from the current image and the prompt's text, same low-level head",
+                                 susie.SuSIEPolicy, susie.SuSIEConfig, susie.STAGES))
 
 
 def get_method(name: str) -> Method:

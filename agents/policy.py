@@ -93,10 +93,14 @@ def _to_device(batch: Mapping[str, Any], device: torch.device) -> dict:
 class CoTDiffusionPolicy(nn.Module):
     """See the module docstring. `cfg` is a `CoTDiffusionConfig`."""
 
+    #: The config class saved beside the weights, and what each stage reads of a sample.
+    CONFIG_CLASS: type[CoTDiffusionConfig] = CoTDiffusionConfig
+    STAGE_FIELDS: Mapping[str, Mapping[str, Any]] = STAGE_FIELDS
+
     def __init__(self, cfg: CoTDiffusionConfig):
         super().__init__()
-        if not isinstance(cfg, CoTDiffusionConfig):
-            raise TypeError(f"cfg must be a CoTDiffusionConfig, got {type(cfg).__name__}")
+        if not isinstance(cfg, self.CONFIG_CLASS):
+            raise TypeError(f"cfg must be a {self.CONFIG_CLASS.__name__}, got {type(cfg).__name__}")
         self.cfg = cfg
         self.alignment = AlignmentModel(cfg.alignment_parts())
         self.planner = VisualPlanner(cfg.planner)
@@ -204,13 +208,18 @@ class CoTDiffusionPolicy(nn.Module):
     def _warn_unknown_words(self, prompt: Mapping[str, Any]) -> None:
         """Warn (once per set of words) about prompt words the tokenizer never saw in training:
         they are split into pieces the model has not learnt to read (a task it was not trained on)."""
-        vocab = self.alignment.encoder.prompt.tokenizer.get_vocab()
+        vocab = self.prompt_tokenizer.get_vocab()
         text = " ".join(piece for kind, piece in prompt.get("segments", ()) if kind == "text")
         unknown = sorted({w for w in re.findall(r"[A-Za-z]+", text) if f"\u2581{w}" not in vocab})
         if unknown and tuple(unknown) not in self._warned_words:
             self._warned_words.add(tuple(unknown))
             warnings.warn(f"prompt words this policy's tokenizer never saw in training: {unknown} (a task or "
                           f"wording it was not trained on; they are read as sub-word pieces)", stacklevel=3)
+
+    @property
+    def prompt_tokenizer(self):
+        """The tokenizer of the prompt's text (saved in the checkpoint's tokenizer/)."""
+        return self.alignment.encoder.prompt.tokenizer
 
     def _observation(self, obs: Mapping[str, Any]) -> dict[str, Any]:
         """The observation as a batch of one: rgb (1, V, 3, H, W) uint8, seg (1, V, H, W) long,
@@ -343,7 +352,7 @@ class CoTDiffusionPolicy(nn.Module):
         self.cfg.save(path / CONFIG_NAME)
         (path / SAMPLERS_NAME).write_text(json.dumps(self.scheduler_configs, indent=2, sort_keys=True) + "\n")
         save_model(self, str(path / WEIGHTS_NAME))
-        self.alignment.encoder.prompt.tokenizer.save_pretrained(path / TOKENIZER_DIR)
+        self.prompt_tokenizer.save_pretrained(path / TOKENIZER_DIR)
         norm = self.low_level.normalizer
         stats = {k: getattr(norm, k).tolist() for k in ("low", "high", "shift", "scale")}
         (path / NORMALIZER_NAME).write_text(json.dumps(
@@ -360,7 +369,7 @@ class CoTDiffusionPolicy(nn.Module):
             if not (path / name).exists():
                 raise FileNotFoundError(f"{path}: no {name}; not a CoTDiffusionPolicy checkpoint "
                                         f"(save_pretrained writes {CONFIG_NAME}, {WEIGHTS_NAME}, {TOKENIZER_DIR}/)")
-        cfg = CoTDiffusionConfig.load(path / CONFIG_NAME)
+        cfg = cls.CONFIG_CLASS.load(path / CONFIG_NAME)
         policy = cls(cfg.with_overrides(**{"prompt_encoder.tokenizer_path": str(path / TOKENIZER_DIR)}))
         policy.cfg = cfg  # as saved: the tokenizer path is where this copy was read from, not part of the model
         load_model(policy, str(path / WEIGHTS_NAME), device=str(device))

@@ -81,7 +81,7 @@ from tqdm.auto import tqdm
 from agents.config import PART_CONFIGS, PRESETS, CoTDiffusionConfig, config_diff, head_names, parse_overrides
 from agents.methods import METHODS, get_method
 from agents.planner import make_lr_scheduler, make_optimizer
-from agents.policy import STAGE_FIELDS, STAGE_PART, STAGES, TOKENIZER_DIR, WEIGHTS_NAME, CoTDiffusionPolicy
+from agents.policy import STAGE_PART, STAGES, TOKENIZER_DIR, WEIGHTS_NAME, CoTDiffusionPolicy
 from agents.runs import DATA_MANIFEST, POLICY_DIR, RUNS_DIR, TRAINED_STEPS, new_run_dir, run_method
 from agents.tokenizer import build_prompt_tokenizer, corpus_lines
 from cotd_maniskill.dataset import KeyframeDataset, collate
@@ -566,7 +566,8 @@ def train_stage(accelerator: Accelerator, args, cfg: CoTDiffusionConfig, policy:
         if accelerator.is_main_process:
             print(f"agents.train: {stage} already has {step} steps (>= --steps {total}); skipped", file=sys.stderr)
         return {"steps": step, "skipped": True}
-    if stage == "planner" and not done.get("align") and step == 0 and accelerator.is_main_process:
+    if (stage == "planner" and "align" in get_method(args.method).stages and not done.get("align") and step == 0
+            and accelerator.is_main_process):
         warnings.warn("training the planner on an untrained alignment module: run --stage align first "
                       "(then --stage planner --resume), or --stage all", stacklevel=2)
 
@@ -612,7 +613,7 @@ def train_stage(accelerator: Accelerator, args, cfg: CoTDiffusionConfig, policy:
     # the loader draws its workers' base seed from its own generator, not from the global RNG that
     # the model's noise uses, so that making it anew on resume changes nothing
     # each stage reads only the images it uses (the low-level head: two, no prompt)
-    loader = DataLoader(dataset.with_fields(**STAGE_FIELDS[stage]), batch_sampler=sampler, collate_fn=collate, num_workers=args.workers,
+    loader = DataLoader(dataset.with_fields(**policy.STAGE_FIELDS[stage]), batch_sampler=sampler, collate_fn=collate, num_workers=args.workers,
                         generator=torch.Generator().manual_seed(stage_seed(args.seed, stage, rank)))
     batches = iter(loader)
     t_last = time.perf_counter()

@@ -33,7 +33,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from agents.runs import TRAINED_STEPS, trained_steps
+from agents.runs import TRAINED_STEPS, run_method, trained_steps
 from agents.samplers import SAMPLERS
 from eval.policies import LOW_LEVELS, POLICY_KINDS, PolicyError, PolicySpec, image_spec, policy_dir
 from eval.runner import DEFAULT_EVAL_SEED, LEVELS, SeedOverlapError, check_seeds, check_setting
@@ -150,9 +150,15 @@ def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence
             for r in sorted(set(runs) - set(planned)):
                 print(f"{r}: its planner was never trained (policy/{TRAINED_STEPS}): not evaluated as {name}; "
                       f"its low-level head still serves --policy oracle-subgoal", file=sys.stderr)
-            trained = [make_spec(kind=name, run=r, sampler=sampler, sampling_steps=sampling_steps) for r in planned]
-            group = f"{name} ({len(trained)} runs)" if len(trained) > 1 else None
-            out += [Policy(s, group or s.label) for s in trained]
+            # the runs of one method (training seeds) form one group: a row "cotd (3 runs)", "susie (2 runs)"
+            by_method: dict[str, list[str]] = {}
+            for r in planned:
+                by_method.setdefault(run_method(r), []).append(r)
+            for method, method_runs in by_method.items():
+                trained = [make_spec(kind=name, run=r, sampler=sampler, sampling_steps=sampling_steps)
+                           for r in method_runs]
+                group = f"{method} ({len(trained)} runs)" if len(trained) > 1 else None
+                out += [Policy(s, group or s.label) for s in trained]
         elif name in kinds:
             for low in dict.fromkeys(low_levels if kind.takes_low_level else ("learned",)):
                 s = make_spec(kind=name, run=runs[0] if runs and kind.needs_run(low) else None, low_level=low)

@@ -296,7 +296,7 @@ class TrainedRunKind(PolicyKind):
 
     @classmethod
     def label(cls, spec: PolicySpec) -> str:
-        return f"{spec.kind}:{Path(spec.run).name}"
+        return f"{run_method(spec.run)}:{Path(spec.run).name}"  # the method it was trained with
 
     @classmethod
     def make_agent(cls, spec: PolicySpec, make_env) -> Agent:

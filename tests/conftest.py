@@ -39,6 +39,17 @@ def make_tabletop():
         env.close()
 
 
+@pytest.fixture(scope="session")
+def sweep_demos(tmp_path_factory):
+    """Three SweepWithoutExceeding train-level demonstrations at 32 px, made once per test session
+    (the tiny demo set of the training and baseline tests)."""
+    from cotd_maniskill import gen_demos
+
+    out = tmp_path_factory.mktemp("sweep-demos")
+    gen_demos.main(["--task", "constraints", "--num-episodes", "3", "--obs-res", "32", "--out", str(out)])
+    return out
+
+
 @pytest.fixture(scope="module")
 def one_torch_thread():
     """Tiny models run several times faster on one thread than on two contended cores (on a

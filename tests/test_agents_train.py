@@ -22,7 +22,6 @@ from agents.config import (CoTDiffusionConfig, LowLevelConfig, OptimConfig, Plan
                            parse_overrides)
 from agents.planner import make_optimizer
 from agents.policy import STAGE_PART, CoTDiffusionPolicy
-from cotd_maniskill import gen_demos
 from cotd_maniskill.dataset import KeyframeDataset, collate
 
 ROOT = Path(__file__).parents[1]
@@ -34,10 +33,8 @@ def _one_thread(one_torch_thread):
 
 
 @pytest.fixture(scope="module")
-def demos(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("demos")
-    gen_demos.main(["--task", "constraints", "--num-episodes", "3", "--obs-res", "32", "--out", str(out)])
-    return out
+def demos(sweep_demos) -> Path:
+    return sweep_demos
 
 
 @pytest.fixture(scope="module")

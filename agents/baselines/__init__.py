@@ -1,0 +1,1 @@
+"""The reference's baselines as methods of `agents.methods` (one module each)."""
