@@ -1,5 +1,5 @@
-"""`python -m agents.bench train` on 32 px demonstrations generated here (cpu-tiny, 2 steps per
-stage). The sampler comparison is `eval.subgoal_quality` (tests/test_eval_subgoal_quality.py)."""
+"""`python -m agents.bench train` on the session's 32 px sweep demonstrations (cpu-tiny, 2 steps
+per stage). The sampler comparison is `eval.subgoal_quality` (tests/test_eval_subgoal_quality.py)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ import pytest
 
 from agents import bench
 from agents.policy import STAGES
-from cotd_maniskill import gen_demos
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -18,10 +17,8 @@ def _one_thread(one_torch_thread):
 
 
 @pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    data = tmp_path_factory.mktemp("bench") / "demos"
-    gen_demos.main(["--task", "constraints", "--num-episodes", "2", "--obs-res", "32", "--out", str(data)])
-    return data
+def demos(sweep_demos):
+    return sweep_demos
 
 
 def test_train_table(demos, tmp_path, capsys):

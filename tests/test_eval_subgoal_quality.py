@@ -1,6 +1,6 @@
 """`python -m eval.subgoal_quality` and its metrics: SSIM, the placement error, the Fréchet
 distance and CLIPScore (a tiny random CLIP saved here), and the CLI on a tiny trained policy
-(cpu-tiny, 2 steps per stage) with 32 px demonstrations generated here."""
+(cpu-tiny, 2 steps per stage) on the session's 32 px sweep demonstrations."""
 
 from __future__ import annotations
 
@@ -32,10 +32,9 @@ def _one_thread(one_torch_thread):
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
+def trained(tmp_path_factory, sweep_demos):
     root = tmp_path_factory.mktemp("subgoal_quality")
-    data = root / "demos"
-    gen_demos.main(["--task", "constraints", "--num-episodes", "2", "--obs-res", "32", "--out", str(data)])
+    data = sweep_demos
     train.main(["--data", str(data), "--out", str(root / "run"), "--preset", "cpu-tiny", "--stage", "all",
                 "--steps", "2", "--batch-size", "2", "--no-progress"])
     return data, root / "run" / "policy"
