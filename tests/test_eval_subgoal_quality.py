@@ -95,6 +95,19 @@ def test_ssim_properties():
         im.ssim(a, a[0])
 
 
+def test_ssim_matches_scikit_image():
+    """Reference values computed once with scikit-image 0.26.0 on these images:
+    `skimage.metrics.structural_similarity(a, y, data_range=1.0, channel_axis=0,
+    gaussian_weights=True, sigma=1.5, use_sample_covariance=False)` (Wang et al.'s setting)."""
+    rng = np.random.default_rng(0)
+    a = rng.random((3, 24, 24))
+    smooth = (a + np.roll(a, 1, axis=-1) + np.roll(a, 1, axis=-2)) / 3
+    b = np.clip(0.7 * smooth + 0.2 + 0.05 * rng.standard_normal(a.shape), 0, 1)
+    c = np.clip(a + 0.3 * rng.standard_normal(a.shape), 0, 1)
+    for y, reference in ((b, 0.34999912117166376), (c, 0.6854190821137721)):
+        assert float(im.ssim(torch.tensor(a), torch.tensor(y))) == pytest.approx(reference, abs=1e-6)
+
+
 def test_mse_and_psnr():
     a = torch.zeros(1, 3, 4, 4, dtype=torch.uint8)
     b = torch.full((1, 3, 4, 4), 51, dtype=torch.uint8)  # 0.2 on [0, 1]
