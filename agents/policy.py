@@ -54,7 +54,7 @@ from torch import nn
 
 from agents import samplers
 from agents.alignment import AlignmentModel
-from agents.config import CoTDiffusionConfig
+from agents.config import PART_CONFIGS, CoTDiffusionConfig
 from agents.ema import make_ema
 from agents.grounding import planner_maps, prompt_slots
 from agents.low_level import LowLevelPolicy
@@ -96,6 +96,14 @@ class CoTDiffusionPolicy(nn.Module):
     #: The config class saved beside the weights, and what each stage reads of a sample.
     CONFIG_CLASS: type[CoTDiffusionConfig] = CoTDiffusionConfig
     STAGE_FIELDS: Mapping[str, Mapping[str, Any]] = STAGE_FIELDS
+    #: The config parts and the weights (state-dict prefixes) of each stage's modules, and the
+    #: stages each is trained on top of: the planner on the frozen alignment module; the low-level
+    #: head stands alone (its own encoder, the true keyframes), so it may come before the planner.
+    STAGE_CONFIG_PARTS: Mapping[str, tuple[str, ...]] = {"align": tuple(PART_CONFIGS), "planner": ("planner",),
+                                                         "low-level": ("low_level",)}
+    STAGE_WEIGHTS: Mapping[str, tuple[str, ...]] = {"align": ("alignment.",), "planner": ("planner.", "planner_ema."),
+                                                    "low-level": ("low_level.",)}
+    BUILT_ON: Mapping[str, tuple[str, ...]] = {"align": (), "planner": ("align",), "low-level": ()}
 
     def __init__(self, cfg: CoTDiffusionConfig):
         super().__init__()

@@ -78,7 +78,7 @@ from safetensors.torch import load_file, load_model
 from torch.utils.data import DataLoader, Sampler
 from tqdm.auto import tqdm
 
-from agents.config import PART_CONFIGS, PRESETS, CoTDiffusionConfig, config_diff, head_names, parse_overrides
+from agents.config import PRESETS, CoTDiffusionConfig, config_diff, head_names, parse_overrides
 from agents.methods import METHODS, get_method
 from agents.planner import make_lr_scheduler, make_optimizer
 from agents.policy import STAGE_PART, STAGES, TOKENIZER_DIR, WEIGHTS_NAME, CoTDiffusionPolicy
@@ -295,21 +295,14 @@ def with_run_tokenizer(accelerator: Accelerator, cfg: CoTDiffusionConfig, run: P
     return cfg.with_overrides(**{"prompt_encoder.tokenizer_path": str(path.resolve())})
 
 
-#: The stages each stage is trained on top of: the planner on the frozen alignment module; the
-#: low-level head stands alone (its own encoder, the true keyframes), so it may come before the planner.
-BUILT_ON = {"align": (), "planner": ("align",), "low-level": ()}
-#: The config parts and the weights (state-dict prefixes) of each stage's modules.
-STAGE_CONFIG_PARTS = {"align": tuple(PART_CONFIGS), "planner": ("planner",), "low-level": ("low_level",)}
-STAGE_WEIGHTS = {"align": ("alignment.",), "planner": ("planner.", "planner_ema."), "low-level": ("low_level.",)}
-
-
 def check_resume_config(saved: CoTDiffusionConfig, wanted: CoTDiffusionConfig, resumed_stage: str | None,
-                        path: Path, untrained: tuple[str, ...] = ()) -> None:
+                        path: Path, untrained: tuple[str, ...] = (),
+                        policy_class: type[CoTDiffusionPolicy] = CoTDiffusionPolicy) -> None:
     """Refuse a checkpoint whose model differs from the one requested, naming the fields. The
     optimiser of the stage that goes on from the checkpoint (`resumed_stage`) must match too,
     but for its total_steps (a stage may be trained further). The parts of the `untrained` stages
-    may differ: nothing of them has been learnt yet."""
-    free = RESUME_FREE + tuple(f"{part}." for stage in untrained for part in STAGE_CONFIG_PARTS[stage])
+    (`policy_class.STAGE_CONFIG_PARTS`) may differ: nothing of them has been learnt yet."""
+    free = RESUME_FREE + tuple(f"{part}." for stage in untrained for part in policy_class.STAGE_CONFIG_PARTS[stage])
     diffs = []
     for key, a, b in config_diff(saved.to_dict(), wanted.to_dict()):
         if key.startswith(free):
@@ -327,10 +320,10 @@ def check_resume_config(saved: CoTDiffusionConfig, wanted: CoTDiffusionConfig, r
 
 
 # ---------------------------------------------------------------------------------- checkpoints
-def untrained_stages(state: dict[str, Any]) -> tuple[str, ...]:
-    """The stages of which a checkpoint holds no trained step."""
+def untrained_stages(state: dict[str, Any], stages: tuple[str, ...] = STAGES) -> tuple[str, ...]:
+    """The stages (of a method's `stages`) of which a checkpoint holds no trained step."""
     progress = {**state["stages_done"], state["stage"]: state["step"]}
-    return tuple(s for s in STAGES if progress.get(s, 0) == 0)
+    return tuple(s for s in stages if progress.get(s, 0) == 0)
 
 
 def load_trained_weights(policy: CoTDiffusionPolicy, path: Path, untrained: tuple[str, ...]) -> None:
@@ -339,7 +332,7 @@ def load_trained_weights(policy: CoTDiffusionPolicy, path: Path, untrained: tupl
     if not untrained:
         load_model(policy, str(path))
         return
-    skip = tuple(prefix for stage in untrained for prefix in STAGE_WEIGHTS[stage])
+    skip = tuple(prefix for stage in untrained for prefix in policy.STAGE_WEIGHTS[stage])
     kept = {k: v for k, v in load_file(str(path)).items() if not k.startswith(skip)}
     missing, unexpected = policy.load_state_dict(kept, strict=False)
     # the checkpoint stores a tensor shared by two modules once (safetensors' save_model)
@@ -489,9 +482,10 @@ def main(argv=None) -> dict[str, Any]:
         saved = method.config_class.load(ckpt / "config.json")
         # the stages not run now keep the optimiser they were trained with
         cfg = cfg.with_overrides(**{f"{STAGE_PART[s]}.optim": saved.get(f"{STAGE_PART[s]}.optim").to_dict()
-                                    for s in STAGES if s not in stages})
+                                    for s in method.stages if s not in stages})
         goes_on = state["stage"] in stages and state["step"] < cfg.get(f"{STAGE_PART[state['stage']]}.optim.total_steps")
-        check_resume_config(saved, cfg, state["stage"] if goes_on else None, ckpt, untrained_stages(state))
+        check_resume_config(saved, cfg, state["stage"] if goes_on else None, ckpt,
+                            untrained_stages(state, method.stages), method.policy_class)
         if goes_on and state["seed"] != args.seed:
             raise TrainError(f"{ckpt} was trained with --seed {state['seed']}; resume it with the same seed")
         if goes_on and state["world_size"] != accelerator.num_processes:
@@ -504,7 +498,7 @@ def main(argv=None) -> dict[str, Any]:
         progress[state["stage"]] = state["step"]
     for stage in stages:  # a stage trained further after a stage built on it was trained: refused
         if progress.get(stage, 0) < cfg.get(f"{STAGE_PART[stage]}.optim.total_steps"):
-            later = [s for s in STAGES if stage in BUILT_ON[s] and progress.get(s, 0) > 0]
+            later = [s for s in method.stages if stage in method.policy_class.BUILT_ON[s] and progress.get(s, 0) > 0]
             if later:
                 raise TrainError(f"{run}: cannot train {stage} further ({progress.get(stage, 0)} steps) after "
                                  f"{', '.join(later)} was trained on it; train into a new --out")
@@ -513,7 +507,7 @@ def main(argv=None) -> dict[str, Any]:
     set_seed(args.seed)  # the initial weights: the same in every process and every run of this seed
     policy = method.policy_class(cfg)
     if state is not None:
-        load_trained_weights(policy, ckpt / WEIGHTS_NAME, untrained_stages(state))
+        load_trained_weights(policy, ckpt / WEIGHTS_NAME, untrained_stages(state, method.stages))
         policy.load_scheduler_configs(ckpt)  # the run samples as its checkpoint does
     policy.to(accelerator.device)
     if accelerator.is_main_process:

@@ -134,6 +134,10 @@ def test_trains_as_a_method_and_evaluates_as_its_own_row(sweep_demos, tmp_path):
                                                r"'low-level'\]"):
         train.main(["--method", "susie", "--data", str(sweep_demos), "--out", str(tmp_path / "x"), "--preset",
                     "cpu-tiny", "--stage", "align", "--steps", "1", "--no-progress"])
+    # the text encoder is trained in the planner stage: its config may not change on --resume
+    with pytest.raises(train.TrainError, match=r"prompt_encoder.num_layers: checkpoint \d+, requested 3"):
+        train.main(["--method", "susie", "--data", str(sweep_demos), "--out", str(run), "--preset", "cpu-tiny",
+                    "--steps", "3", "--resume", "--set", "prompt_encoder.num_layers=3", "--no-progress"])
     # runs of two methods given together: one row each, labelled by the method they were trained with
     other = tmp_path / "cotd-run"
     shutil.copytree(run, other)

@@ -81,6 +81,10 @@ class SuSIEPolicy(CoTDiffusionPolicy):
     CONFIG_CLASS = SuSIEConfig
     STAGE_FIELDS = {"planner": {"frames": ("x_prev", "x_cur"), "segmentation": False, "prompt": True},
                     "low-level": STAGE_FIELDS["low-level"]}
+    # the text encoder is the planner's: its config part is the planner stage's
+    STAGE_CONFIG_PARTS = {"planner": ("planner", "prompt_encoder"), "low-level": ("low_level",)}
+    STAGE_WEIGHTS = {"planner": ("planner.", "planner_ema."), "low-level": ("low_level.",)}
+    BUILT_ON = {"planner": (), "low-level": ()}
 
     def __init__(self, cfg: SuSIEConfig):
         nn.Module.__init__(self)
