@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from agents.baselines import susie
+from agents.baselines import susie, vima
 from agents.config import CoTDiffusionConfig, ConfigBase
 from agents.policy import STAGES, CoTDiffusionPolicy
 from agents.registry import Registry
@@ -36,6 +36,9 @@ class Method:
     policy_class: type[torch.nn.Module]
     config_class: type[ConfigBase]
     stages: tuple[str, ...]
+    #: The stage without which the closed loop has nothing to act with (a run that trained only
+    #: CoTDiffusion's low-level head is not evaluated as the method).
+    acting_stage: str = "planner"
 
     def load(self, path: str | Path, device: str | torch.device = "cpu") -> torch.nn.Module:
         """The policy saved in `path` (a `save_pretrained` directory)."""
@@ -46,6 +49,17 @@ METHODS.register("cotd")(Method("CoTDiffusion: alignment, visual planner, low-le
                                 CoTDiffusionConfig, STAGES))
 METHODS.register("susie")(Method("SuSIE: subgoal images from the current image and the prompt's text, same low-level head",
                                  susie.SuSIEPolicy, susie.SuSIEConfig, susie.STAGES))
+METHODS.register("vima")(Method("VIMA: end-to-end, prompt cross-attention over the trajectory's object tokens",
+                                vima.VIMAPolicy, vima.VIMAConfig, vima.STAGES, acting_stage="policy"))
+
+#: Every method's stages in one order (CoTDiffusion's first: their indices seed the data order
+#: and the RNG of each stage, `agents.train`) and the config part of each stage's optimiser.
+ALL_STAGES: tuple[str, ...] = tuple(dict.fromkeys(s for name in METHODS for s in METHODS.get(name).stages))
+STAGE_PART: dict[str, str] = {}
+for _name in METHODS:
+    for _stage, _part in METHODS.get(_name).policy_class.STAGE_PART.items():
+        if STAGE_PART.setdefault(_stage, _part) != _part:
+            raise ValueError(f"stage {_stage!r} holds its optimiser in {STAGE_PART[_stage]!r} and {_part!r}")
 
 
 def get_method(name: str) -> Method:
@@ -53,4 +67,4 @@ def get_method(name: str) -> Method:
     return METHODS.get(name)
 
 
-__all__ = ["METHODS", "Method", "get_method"]
+__all__ = ["ALL_STAGES", "METHODS", "STAGE_PART", "Method", "get_method"]

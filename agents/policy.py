@@ -104,6 +104,8 @@ class CoTDiffusionPolicy(nn.Module):
     STAGE_WEIGHTS: Mapping[str, tuple[str, ...]] = {"align": ("alignment.",), "planner": ("planner.", "planner_ema."),
                                                     "low-level": ("low_level.",)}
     BUILT_ON: Mapping[str, tuple[str, ...]] = {"align": (), "planner": ("align",), "low-level": ()}
+    #: The config part holding each stage's optimiser (`<part>.optim`).
+    STAGE_PART: Mapping[str, str] = STAGE_PART
 
     def __init__(self, cfg: CoTDiffusionConfig):
         super().__init__()
@@ -188,6 +190,12 @@ class CoTDiffusionPolicy(nn.Module):
         finally:
             grounding.train(was_training)
         return planner_maps(out), out
+
+    def prepare_stage(self, stage: str, dataset) -> None:
+        """Fit what a stage needs from its training data before its first step: the low-level
+        head's action normaliser (`dataset` is the `KeyframeDataset`)."""
+        if stage == "low-level":
+            self.low_level.normalizer.fit(dataset.actions().to(self.device))
 
     @torch.no_grad()
     def update_ema(self):

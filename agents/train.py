@@ -81,7 +81,8 @@ from tqdm.auto import tqdm
 from agents.config import PRESETS, CoTDiffusionConfig, config_diff, head_names, parse_overrides
 from agents.methods import METHODS, get_method
 from agents.planner import make_lr_scheduler, make_optimizer
-from agents.policy import STAGE_PART, STAGES, TOKENIZER_DIR, WEIGHTS_NAME, CoTDiffusionPolicy
+from agents.methods import ALL_STAGES, STAGE_PART
+from agents.policy import STAGES, TOKENIZER_DIR, WEIGHTS_NAME, CoTDiffusionPolicy
 from agents.runs import DATA_MANIFEST, POLICY_DIR, RUNS_DIR, TRAINED_STEPS, new_run_dir, run_method
 from agents.tokenizer import build_prompt_tokenizer, corpus_lines
 from cotd_maniskill.dataset import KeyframeDataset, collate
@@ -111,7 +112,7 @@ def epoch_permutation(n: int, seed: int, stage: str, epoch: int, groups: np.ndar
     samples (each task keeps its share of the data). With `groups` (each sample's task, for
     `data.task_mix="equal"`): every task contributes as many samples as the largest one, its
     own samples each used once or more (whole reshuffled passes, then a random part of one)."""
-    rng = np.random.default_rng([seed, STAGES.index(stage), epoch])
+    rng = np.random.default_rng([seed, ALL_STAGES.index(stage), epoch])
     if groups is None:
         return rng.permutation(n)
     members = [np.flatnonzero(groups == g) for g in np.unique(groups)]
@@ -186,7 +187,7 @@ def set_rng_state(state: dict[str, Any]):
 
 def stage_seed(seed: int, stage: str, rank: int) -> int:
     """The seed of a stage's model randomness (noise, timesteps, CFG drop) in one process."""
-    return int(np.random.SeedSequence([seed, STAGES.index(stage), rank]).generate_state(1)[0])
+    return int(np.random.SeedSequence([seed, ALL_STAGES.index(stage), rank]).generate_state(1)[0])
 
 
 # ---------------------------------------------------------------------------------- logging
@@ -452,7 +453,7 @@ def main(argv=None) -> dict[str, Any]:
     stages = list(method.stages) if args.stage == "all" else [args.stage]
     run: Path = args.out
     try:
-        overrides = parse_overrides(args.set or [])
+        overrides = parse_overrides(args.set or [], get_method(args.method).config_class)
     except ValueError as err:
         raise TrainError(f"--set: {err}") from None
     try:
@@ -566,8 +567,8 @@ def train_stage(accelerator: Accelerator, args, cfg: CoTDiffusionConfig, policy:
                       "(then --stage planner --resume), or --stage all", stacklevel=2)
 
     module = policy.set_stage(stage)
-    if stage == "low-level" and step == 0:
-        policy.low_level.normalizer.fit(dataset.actions().to(accelerator.device))
+    if step == 0:
+        policy.prepare_stage(stage, dataset)
     optimizer = make_optimizer(module, optim)
     scheduler = make_lr_scheduler(optimizer, optim)
     epoch, position = 0, 0
@@ -676,7 +677,7 @@ def cli(argv=None) -> int:
     except (TrainError, DemoFileError) as err:
         print(f"agents.train: error: {err}", file=sys.stderr)
         return 2
-    for stage in STAGES:
+    for stage in ALL_STAGES:
         if stage in summary and not summary[stage].get("skipped"):
             s = summary[stage]
             print(f"{stage}: {s['steps']} steps, last loss {s['loss']:.4f}, {s['samples_per_s']:.1f} samples/s")

@@ -24,6 +24,9 @@ that led from x_{i-1} to x_i. Keys (V views, in `views` order; H = W = the files
     prompt           {template, words, text, segments, assets}  (the same, as one dict)
     objects          {segmentation id: {name, shape, texture, category, role}}
     task, level, size, seed, file, traj, index
+    history_rgb, history_seg, history_actions   (with `with_fields(history=True)`) keyframes
+                     x_0..x_{i-1} (i, V, 3, H, W) and their segmentations (i, V, H, W), the
+                     primitives 1..i-1 between them float32 (i-1, 6)
 
 `dataset.with_fields(frames, segmentation, prompt)` gives a copy whose samples hold only some
 of the images (and optionally no segmentations or prompt), for a consumer that needs less.
@@ -131,6 +134,7 @@ class KeyframeDataset(Dataset):
         self.frames: tuple[str, ...] = IMAGE_KEYS
         self.segmentation = True
         self.prompt = True
+        self.history = False
         roots = _as_list(paths)
         if not roots:
             raise DemoFileError("KeyframeDataset", "no paths given")
@@ -169,18 +173,20 @@ class KeyframeDataset(Dataset):
         self._reset_process_state()
 
     def with_fields(self, frames: Sequence[str] = IMAGE_KEYS, segmentation: bool = True,
-                    prompt: bool = True) -> "KeyframeDataset":
+                    prompt: bool = True, history: bool = False) -> "KeyframeDataset":
         """A copy of this dataset (same index, files opened anew) whose samples hold only the
         images `frames` (a subset of x0, x_prev, x_cur, x_next), their segmentations only with
         `segmentation`, the residual mask only when both x_prev and x_cur are read, and the
         prompt only with `prompt`; everything else a sample holds stays. Reading less is what
-        makes a training stage that needs two images not wait for the other two."""
+        makes a training stage that needs two images not wait for the other two. `history`
+        adds the episode so far (`history_rgb`, `history_seg`, `history_actions`), for a policy
+        that reads the whole trajectory."""
         unknown = [f for f in frames if f not in IMAGE_KEYS]
         if unknown or not frames:
             raise ValueError(f"frames must be a non-empty subset of {list(IMAGE_KEYS)}, got {list(frames)}")
         other = copy.copy(self)
         other.frames = tuple(f for f in IMAGE_KEYS if f in frames)
-        other.segmentation, other.prompt = bool(segmentation), bool(prompt)
+        other.segmentation, other.prompt, other.history = bool(segmentation), bool(prompt), bool(history)
         other._reset_process_state()
         return other
 
@@ -442,7 +448,7 @@ class KeyframeDataset(Dataset):
             ep = self._episode(e, info.path, traj, g)
             all_frames = dict(zip(IMAGE_KEYS, (0, step - 1, step, min(step + 1, k))))
             frames = [all_frames[key] for key in self.frames]
-            wanted = sorted(set(frames))
+            wanted = sorted(set(frames) | (set(range(step)) if self.history else set()))
             rgb, seg = [], []
             for v in self.views:
                 rgb.append(read_array(info.path, g[f"keyframes/{v}/rgb"], wanted))
@@ -460,6 +466,14 @@ class KeyframeDataset(Dataset):
             sample[key] = rgb[at[f]]
             if seg is not None:
                 sample[SEG_KEYS[IMAGE_KEYS.index(key)]] = seg[at[f]]
+        if self.history:  # keyframes 0..i-1 and the primitives 1..i-1 between them
+            sample["history_rgb"] = rgb[[at[f] for f in range(step)]]
+            if seg is not None:
+                sample["history_seg"] = seg[[at[f] for f in range(step)]]
+            past = [ep["by_step"].get(s) for s in range(1, step)]
+            if None in past:
+                raise DemoFileError(info.path, f"no executed primitive leads to keyframe {past.index(None) + 1}", traj)
+            sample["history_actions"] = torch.from_numpy(ep["pose"][past].reshape(step - 1, ep["pose"].shape[1]).copy())
         if seg is not None and "x_prev" in sample and "x_cur" in sample:
             sample["residual_mask"] = residual_mask(sample["x_prev"], sample["x_cur"], sample["seg_prev"],
                                                     sample["seg_cur"], self.residual_threshold)
@@ -494,14 +508,15 @@ class KeyframeDataset(Dataset):
 
 
 def collate(samples: list[dict]) -> dict:
-    """Batch samples: tensors (all of fixed size) are stacked, everything else (prompt text,
-    segments and images, object tables, names) is kept as a list, one entry per sample."""
+    """Batch samples: tensors of one shape are stacked, everything else (prompt text, segments
+    and images, object tables, names, the `history_*` tensors whose length is the step) is kept
+    as a list, one entry per sample."""
     if not samples:
         return {}
     out = {}
     for key in samples[0]:
         values = [s[key] for s in samples]
-        if isinstance(values[0], torch.Tensor):
+        if isinstance(values[0], torch.Tensor) and len({tuple(v.shape) for v in values}) == 1:
             out[key] = torch.stack(values)
         else:
             out[key] = values

@@ -126,10 +126,13 @@ def make_spec(**kwargs) -> PolicySpec:
 
 
 def planner_trained(run: str) -> bool:
-    """False only for a run whose record says its planner stage was never trained (a run that
-    trained the low-level head alone); runs without the record count as trained."""
+    """False only for a run whose record says the stage its method acts with (`Method.acting_stage`:
+    CoTDiffusion's planner) was never trained (a run that trained the low-level head alone);
+    runs without the record count as trained."""
+    from agents.methods import get_method  # torch and the models: only when runs are evaluated
+
     steps = trained_steps(policy_dir(run))
-    return steps is None or steps.get("planner", 0) > 0
+    return steps is None or steps.get(get_method(run_method(run)).acting_stage, 0) > 0
 
 
 def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence[str] = ("learned",),

@@ -213,8 +213,9 @@ class CoTDiffusionAgent(Agent):
         self.last_info = dict(self.policy.last_info)
         if action is None:
             return None
-        self.last_subgoal = self.policy.last_subgoal.cpu()
-        self.subgoals.append(self.last_subgoal)
+        if self.policy.last_subgoal is not None:  # an end-to-end method draws none
+            self.last_subgoal = self.policy.last_subgoal.cpu()
+            self.subgoals.append(self.last_subgoal)
         return to_primitive(action)
 
 

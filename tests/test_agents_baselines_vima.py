@@ -1,0 +1,142 @@
+"""VIMA (`agents.baselines.vima`): action bins, the trajectory loss, the closed loop without
+subgoals, save / load, and training as a registered method, on the session's tiny sweep demos."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from agents import train
+from agents.baselines.vima import VIMAConfig, VIMAPolicy
+from agents.methods import METHODS
+from agents.planner import make_optimizer
+from agents.runs import POLICY_DIR, run_method
+from cotd_maniskill.dataset import KeyframeDataset, collate
+from eval import cli_common as cc
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread(one_torch_thread):
+    """Every test here runs on one torch thread (see conftest)."""
+
+
+@pytest.fixture(scope="module")
+def dataset(sweep_demos) -> KeyframeDataset:
+    return KeyframeDataset(sweep_demos).with_fields(**VIMAPolicy.STAGE_FIELDS["policy"])
+
+
+@pytest.fixture(scope="module")
+def full(sweep_demos) -> KeyframeDataset:
+    return KeyframeDataset(sweep_demos)
+
+
+@pytest.fixture(scope="module")
+def batch(dataset) -> dict:
+    return collate([dataset[i] for i in range(len(dataset))])
+
+
+def make_policy(dataset, seed=0, **overrides) -> VIMAPolicy:
+    torch.manual_seed(seed)
+    cfg = VIMAConfig.from_preset("cpu-tiny", **overrides).for_data(dataset.files[0].obs_res, dataset.views)
+    policy = VIMAPolicy(cfg)
+    policy.prepare_stage("policy", dataset)
+    return policy
+
+
+def obs_of(sample: dict, frame: str = "prev") -> dict:
+    rgb, seg = {"0": ("x0", "seg0"), "prev": ("x_prev", "seg_prev"), "cur": ("x_cur", "seg_cur")}[frame]
+    return {"rgb": sample[rgb], "segmentation": sample[seg], "end_effector": int(sample["end_effector"]),
+            "objects": sample["objects"]}
+
+
+def test_config_and_registration():
+    cfg = VIMAConfig.from_preset("cpu-small")
+    assert cfg.vima.embed_dim == cfg.prompt_encoder.embed_dim and not cfg.grounding.enabled
+    assert METHODS.get("vima").stages == ("policy",) and METHODS.get("vima").acting_stage == "policy"
+    with pytest.raises(ValueError, match=r"embed_dim differs: .*vima\.embed_dim=64"):
+        VIMAConfig.from_preset("cpu-tiny", **{"vima.embed_dim": 64})
+    with pytest.raises(ValueError, match=r"VIMAConfig: VIMA has no grounding module"):
+        VIMAConfig.from_preset("cpu-tiny", **{"grounding.enabled": True})
+
+
+def test_action_bins_round_trip(dataset, batch):
+    policy = make_policy(dataset)
+    actions = batch["action"]
+    bins = policy.to_bins(actions)
+    cfg = policy.cfg.vima
+    limits = torch.tensor([cfg.position_bins, cfg.position_bins, cfg.rotation_bins] * 2)
+    assert ((bins >= 0) & (bins < limits)).all()
+    assert torch.equal(policy.to_bins(policy.from_bins(bins)), bins)
+    back = policy.from_bins(bins)
+    span = policy.normalizer.high - policy.normalizer.low  # the fitted range of x0, y0, x1, y1
+    pos = [0, 1, 3, 4]
+    assert ((back[:, pos] - actions[:, pos]).abs() <= span / cfg.position_bins / 2 + 1e-5).all()
+    turn = torch.atan2(torch.sin(back[:, [2, 5]] - actions[:, [2, 5]]), torch.cos(back[:, [2, 5]] - actions[:, [2, 5]]))
+    assert (turn.abs() <= math.pi / cfg.rotation_bins + 1e-5).all()
+
+
+def test_history_fields_are_the_trajectory_so_far(full, dataset):
+    for i in range(len(full)):
+        s, f = dataset[i], full[i]
+        step = int(s["step"])
+        assert s["history_rgb"].shape[0] == step and s["history_actions"].shape == (step - 1, 6)
+        assert torch.equal(s["history_rgb"][0], f["x0"]) and torch.equal(s["history_rgb"][-1], f["x_prev"])
+        if step > 1:
+            assert torch.equal(s["history_actions"][-1], full[i - 1]["action"])
+
+
+def test_loss_falls_and_the_bins_are_learnt(dataset, batch):
+    policy = make_policy(dataset)
+    module = policy.set_stage("policy")
+    optimizer = make_optimizer(module, policy.cfg.vima.optim)
+    policy.train()
+    history, first = [], None
+    for _ in range(40):
+        torch.manual_seed(0)
+        loss, info = policy(batch, "policy")
+        first = first or info
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        history.append(loss.item())
+    assert history[-1] < 0.5 * history[0], history
+    assert info["bin_acc"] > first["bin_acc"] and info["bin_acc"] > 0.5
+
+
+def test_act_reads_the_trajectory_draws_no_subgoal_and_save_load_repeats_it(dataset, full, tmp_path):
+    policy = make_policy(dataset)
+    sample = full[0]
+    policy.reset(sample["prompt"])
+    actions = [policy.act(obs_of(sample, f)) for f in ("prev", "cur", "cur")]
+    assert all(isinstance(a, np.ndarray) and a.shape == (6,) and np.isfinite(a).all() for a in actions)
+    assert policy.last_subgoal is None and policy.last_info == {"steps": 3, "done": False}
+    policy.save_pretrained(tmp_path / "policy")
+    loaded = VIMAPolicy.from_pretrained(tmp_path / "policy")
+    assert loaded.cfg == policy.cfg
+    for p in (policy, loaded):
+        p.reset(sample["prompt"])
+    for f in ("prev", "cur"):
+        assert np.array_equal(policy.act(obs_of(sample, f)), loaded.act(obs_of(sample, f)))
+    short = make_policy(dataset, **{"vima.max_steps": 2})
+    short.reset(sample["prompt"])
+    assert short.act(obs_of(sample)) is not None and short.act(obs_of(sample, "cur")) is not None
+    assert short.act(obs_of(sample, "cur")) is None  # the decoder reads no longer trajectory
+
+
+def test_trains_as_a_method_and_is_evaluated(sweep_demos, tmp_path):
+    run = tmp_path / "vima-run"
+    summary = train.main(["--method", "vima", "--data", str(sweep_demos), "--out", str(run), "--preset", "cpu-tiny",
+                          "--steps", "3", "--no-progress", "--set", "vima.layers=1"])
+    assert set(summary) >= {"policy"} and run_method(run) == "vima"
+    assert METHODS.get("vima").load(run / POLICY_DIR).cfg.vima.layers == 1
+    resumed = train.main(["--method", "vima", "--data", str(sweep_demos), "--out", str(run), "--preset", "cpu-tiny",
+                          "--steps", "5", "--resume", "--no-progress", "--set", "vima.layers=1"])
+    assert resumed["policy"]["steps"] == 5
+    with pytest.raises(train.TrainError, match=r"vima has no field 'layer'; valid: .*'layers'"):
+        train.main(["--method", "vima", "--data", str(sweep_demos), "--out", str(tmp_path / "x"), "--preset",
+                    "cpu-tiny", "--set", "vima.layer=1", "--no-progress"])
+    (policy,) = cc.policy_specs([str(run)], ["cotd"])
+    assert policy.spec.label == "vima:vima-run"  # trained on its acting stage: evaluated
