@@ -114,7 +114,7 @@ def test_one_config_with_dotted_overrides_and_named_mismatches(dataset):
 
 
 def test_agents_never_import_tasks():
-    for path in sorted((ROOT / "agents").glob("*.py")):
+    for path in sorted((ROOT / "agents").rglob("*.py")):
         assert not re.search(r"^\s*(from|import)\s+tasks\b", path.read_text(), re.M), path.name
 
 
