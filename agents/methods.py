@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from agents.baselines import susie, vima
+from agents.baselines import flamingo, gato, susie, vima
 from agents.config import CoTDiffusionConfig, ConfigBase
 from agents.policy import STAGES, CoTDiffusionPolicy
 from agents.registry import Registry
@@ -51,6 +51,11 @@ METHODS.register("susie")(Method("SuSIE: subgoal images from the current image a
                                  susie.SuSIEPolicy, susie.SuSIEConfig, susie.STAGES))
 METHODS.register("vima")(Method("VIMA: end-to-end, prompt cross-attention over the trajectory's object tokens",
                                 vima.VIMAPolicy, vima.VIMAConfig, vima.STAGES, acting_stage="policy"))
+METHODS.register("gato")(Method("Gato: end-to-end, one causal sequence of prompt tokens and image patches",
+                                gato.GatoPolicy, gato.GatoConfig, vima.STAGES, acting_stage="policy"))
+METHODS.register("flamingo")(Method("Flamingo: end-to-end, resampled image latents, prompt cross-attention",
+                                    flamingo.FlamingoPolicy, flamingo.FlamingoConfig, vima.STAGES,
+                                    acting_stage="policy"))
 
 #: Every method's stages in one order (CoTDiffusion's first: their indices seed the data order
 #: and the RNG of each stage, `agents.train`) and the config part of each stage's optimiser.

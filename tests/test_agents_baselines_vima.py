@@ -58,7 +58,7 @@ def test_config_and_registration():
     assert METHODS.get("vima").stages == ("policy",) and METHODS.get("vima").acting_stage == "policy"
     with pytest.raises(ValueError, match=r"embed_dim differs: .*vima\.embed_dim=64"):
         VIMAConfig.from_preset("cpu-tiny", **{"vima.embed_dim": 64})
-    with pytest.raises(ValueError, match=r"VIMAConfig: VIMA has no grounding module"):
+    with pytest.raises(ValueError, match=r"VIMAConfig: VIMA fixes grounding.enabled=False"):
         VIMAConfig.from_preset("cpu-tiny", **{"grounding.enabled": True})
 
 
@@ -140,3 +140,39 @@ def test_trains_as_a_method_and_is_evaluated(sweep_demos, tmp_path):
                     "cpu-tiny", "--set", "vima.layer=1", "--no-progress"])
     (policy,) = cc.policy_specs([str(run)], ["cotd"])
     assert policy.spec.label == "vima:vima-run"  # trained on its acting stage: evaluated
+
+
+@pytest.mark.parametrize("method, tokens_per_frame", [("gato", 2 * 4), ("flamingo", 4)])
+def test_gato_and_flamingo_are_vima_with_other_observation_tokens(dataset, full, batch, tmp_path, method,
+                                                                  tokens_per_frame):
+    m = METHODS.get(method)
+    torch.manual_seed(0)
+    cfg = m.config_class.from_preset("cpu-tiny").for_data(dataset.files[0].obs_res, dataset.views)
+    policy = m.policy_class(cfg)
+    policy.prepare_stage("policy", dataset)
+    with pytest.raises(TypeError, match=f"cfg must be a {m.config_class.__name__}"):
+        m.policy_class(VIMAConfig.from_preset("cpu-tiny").for_data(dataset.files[0].obs_res, dataset.views))
+    sample = full[0]
+    tokens, mask = policy.observation_tokens(sample["x0"][None], sample["seg0"][None],
+                                             torch.tensor([int(sample["end_effector"])]), None)
+    # 32 px views in 16 px patches: 4 per view (gato); flamingo resamples them into 4 latents
+    assert tokens.shape == (1, tokens_per_frame, cfg.vima.embed_dim) and bool(mask.all())
+    module = policy.set_stage("policy")
+    optimizer = make_optimizer(module, cfg.vima.optim)
+    policy.train()
+    history = []
+    for _ in range(30):
+        torch.manual_seed(0)
+        loss, _ = policy(batch, "policy")
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        history.append(loss.item())
+    assert history[-1] < 0.6 * history[0], history
+    policy.save_pretrained(tmp_path / method)
+    loaded = m.load(tmp_path / method)
+    for p in (policy, loaded):
+        p.reset(sample["prompt"])
+    for f in ("prev", "cur"):
+        assert np.array_equal(policy.act(obs_of(sample, f)), loaded.act(obs_of(sample, f)))
+    assert loaded.last_subgoal is None

@@ -38,7 +38,7 @@ from torch import nn
 from agents.config import (SHARED_FIELDS, ConfigBase, CoTDiffusionConfig, OptimConfig, _preset, merge_dicts,
                            nest_overrides)
 from agents.encoder import MultimodalEncoder
-from agents.layers import CrossAttentionBlock, mlp
+from agents.layers import CrossAttentionBlock, SelfAttentionBlock, mlp
 from agents.normalizer import ActionNormalizer
 from agents.policy import CONFIG_NAME, TOKENIZER_DIR, WEIGHTS_NAME, CoTDiffusionPolicy
 
@@ -56,6 +56,12 @@ VIMA_PRESETS: dict[str, dict[str, Any]] = {
 }
 #: Token kinds within a step: the observation's objects, the action query, the action taken.
 OBS, QUERY, ACTION = 0, 1, 2
+#: What an observation becomes (`vima.observation`): its object tokens (VIMA), its image patches
+#: (Gato), or a few latents resampled from the patches (Flamingo's Perceiver resampler).
+OBSERVATION_TOKENS = ("objects", "patches", "resampled")
+#: How the decoder reads the prompt (`vima.prompt_in`): cross-attention in every block (VIMA,
+#: Flamingo) or as the prefix of one causal sequence (Gato).
+PROMPT_INPUTS = ("cross-attention", "prefix")
 
 
 @dataclass
@@ -72,19 +78,30 @@ class VIMADecoderConfig(ConfigBase):
     max_steps: int = 16
     position_bins: int = 64
     rotation_bins: int = 36
+    observation: str = "objects"
+    prompt_in: str = "cross-attention"
+    patch_size: int = 16
+    resampler_latents: int = 4
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-4, warmup_steps=7000, batch_size=128))
 
     def validate(self):
-        self._positive("embed_dim", "layers", "heads", "max_steps", "position_bins", "rotation_bins")
+        self._positive("embed_dim", "layers", "heads", "max_steps", "position_bins", "rotation_bins", "patch_size",
+                       "resampler_latents")
         self._divides("embed_dim", "heads")
         self._fraction("dropout")
+        self._one_of("observation", OBSERVATION_TOKENS)
+        self._one_of("prompt_in", PROMPT_INPUTS)
 
 
 @dataclass
 class VIMAConfig(CoTDiffusionConfig):
-    """A `CoTDiffusionConfig` with VIMA's decoder (`vima`) and `VIMA_FIXED`."""
+    """A `CoTDiffusionConfig` with VIMA's decoder (`vima`) and the settings the method fixes
+    (`FIXED`: `VIMA_FIXED`; a subclass for a variant adds its own)."""
 
     vima: VIMADecoderConfig = field(default_factory=VIMADecoderConfig)
+
+    FIXED: ClassVar[dict[str, Any]] = {**VIMA_FIXED, "vima.observation": "objects", "vima.prompt_in": "cross-attention"}
+    METHOD: ClassVar[str] = "VIMA"
 
     AGREEMENT: ClassVar[dict[str, tuple[str, ...]]] = {
         **SHARED_FIELDS, "embed_dim": (*SHARED_FIELDS["embed_dim"], "vima.embed_dim")}
@@ -94,14 +111,50 @@ class VIMAConfig(CoTDiffusionConfig):
         parts = _preset(preset)
         embed = parts.get("prompt_encoder", {}).get("embed_dim", VIMADecoderConfig.embed_dim)
         data = {"preset": preset, **parts, "vima": {**VIMA_PRESETS[preset], "embed_dim": embed}}
-        return cls.from_dict(merge_dicts(data, nest_overrides({**VIMA_FIXED, **overrides})))
+        return cls.from_dict(merge_dicts(data, nest_overrides({**cls.FIXED, **overrides})))
 
     def validate(self):
         super().validate()
-        wrong = [f"{path}={self.get(path)!r}" for path, value in VIMA_FIXED.items() if self.get(path) != value]
+        wrong = [f"{path}={self.get(path)!r}" for path, value in self.FIXED.items() if self.get(path) != value]
         if wrong:
-            raise ValueError(f"VIMAConfig: VIMA has no grounding module or planner; set "
-                             f"{', '.join(f'{p}={v!r}' for p, v in VIMA_FIXED.items())} (got {', '.join(wrong)})")
+            raise ValueError(f"{type(self).__name__}: {self.METHOD} fixes "
+                             f"{', '.join(f'{p}={v!r}' for p, v in self.FIXED.items())} (got {', '.join(wrong)})")
+
+
+class PatchTokens(nn.Module):
+    """An observation's image patches as tokens (Gato, and Flamingo before its resampler): each
+    view cut into `patch_size` squares, each square linearly embedded, plus its position, its
+    view and the end effector."""
+
+    def __init__(self, cfg: VIMADecoderConfig, image_size: int, num_views: int, num_end_effectors: int):
+        super().__init__()
+        if image_size % cfg.patch_size:
+            raise ValueError(f"vima.patch_size={cfg.patch_size} must divide the image size {image_size}")
+        self.num_views = num_views
+        self.patches = nn.Conv2d(3, cfg.embed_dim, cfg.patch_size, stride=cfg.patch_size)
+        n = (image_size // cfg.patch_size) ** 2
+        self.position = nn.Parameter(torch.randn(num_views, n, cfg.embed_dim) * 0.02)
+        self.end_effector = nn.Embedding(num_end_effectors, cfg.embed_dim)
+
+    def forward(self, rgb: torch.Tensor, end_effector: torch.Tensor) -> torch.Tensor:
+        """rgb (B, V, 3, H, W) uint8, end_effector (B,) -> tokens (B, V * n, D)."""
+        b, v = rgb.shape[:2]
+        x = self.patches(rgb.flatten(0, 1).float() / 127.5 - 1)  # (B V, D, h, w)
+        x = x.flatten(2).transpose(1, 2).reshape(b, v, -1, x.shape[1]) + self.position
+        return x.flatten(1, 2) + self.end_effector(end_effector)[:, None]
+
+
+class Resampler(nn.Module):
+    """Flamingo's Perceiver resampler: `resampler_latents` learnt queries attend to the patches
+    (one block of self-attention over the latents, cross-attention to the patches, MLP)."""
+
+    def __init__(self, cfg: VIMADecoderConfig):
+        super().__init__()
+        self.latents = nn.Parameter(torch.randn(cfg.resampler_latents, cfg.embed_dim) * 0.02)
+        self.block = CrossAttentionBlock(cfg.embed_dim, cfg.heads, cfg.mlp_ratio, cfg.dropout)
+
+    def forward(self, patches: torch.Tensor) -> torch.Tensor:
+        return self.block(self.latents.expand(len(patches), -1, -1), patches)
 
 
 class VIMADecoder(nn.Module):
@@ -115,8 +168,13 @@ class VIMADecoder(nn.Module):
         self.action_embed = mlp([normalized_dim, d, d])
         self.step_embed = nn.Embedding(cfg.max_steps, d)
         self.kind_embed = nn.Embedding(3, d)
-        self.blocks = nn.ModuleList(CrossAttentionBlock(d, cfg.heads, cfg.mlp_ratio, cfg.dropout, causal=True)
-                                    for _ in range(cfg.layers))
+        if cfg.prompt_in == "prefix":  # one causal sequence [prompt, separator, trajectory]
+            self.separator = nn.Parameter(torch.randn(d) * 0.02)
+            self.blocks = nn.ModuleList(SelfAttentionBlock(d, cfg.heads, cfg.mlp_ratio, cfg.dropout, causal=True)
+                                        for _ in range(cfg.layers))
+        else:
+            self.blocks = nn.ModuleList(CrossAttentionBlock(d, cfg.heads, cfg.mlp_ratio, cfg.dropout, causal=True)
+                                        for _ in range(cfg.layers))
         self.norm = nn.LayerNorm(d)
         # per action dimension (x0, y0, yaw0, x1, y1, yaw1): its own categorical head
         self.heads = nn.ModuleList(nn.Linear(d, cfg.rotation_bins if dim in (2, 5) else cfg.position_bins)
@@ -140,9 +198,17 @@ class VIMADecoder(nn.Module):
                           torch.ones(b, t, 1, dtype=torch.bool, device=obs.device)], dim=2)
         mask[:, -1, -1] = False  # a_T is not known
         x, x_mask = tokens.reshape(b, t * (n + 2), d), mask.reshape(b, t * (n + 2))
-        for block in self.blocks:
-            x = block(x, prompt, x_mask, prompt_mask)
-        return self.norm(x.view(b, t, n + 2, d)[:, -1, n])
+        if self.cfg.prompt_in == "prefix":
+            lead = prompt.shape[1] + 1
+            x = torch.cat([prompt, self.separator.expand(b, 1, d), x], dim=1)
+            x_mask = torch.cat([prompt_mask.bool(), torch.ones(b, 1, dtype=torch.bool, device=x.device), x_mask], 1)
+            for block in self.blocks:
+                x = block(x, x_mask)
+            x = x[:, lead:]
+        else:
+            for block in self.blocks:
+                x = block(x, prompt, x_mask, prompt_mask)
+        return self.norm(x.reshape(b, t, n + 2, d)[:, -1, n])
 
     def logits(self, h: torch.Tensor) -> list[torch.Tensor]:
         return [head(h) for head in self.heads]
@@ -155,17 +221,20 @@ class VIMAPolicy(CoTDiffusionPolicy):
     STAGE_PART = {"policy": "vima"}
     STAGE_FIELDS = {"policy": {"frames": ("x_prev",), "segmentation": True, "prompt": True, "history": True}}
     STAGE_CONFIG_PARTS = {"policy": ("object_encoder", "prompt_encoder", "observation", "vima")}
-    STAGE_WEIGHTS = {"policy": ("encoder.", "decoder.", "normalizer.")}
+    STAGE_WEIGHTS = {"policy": ("encoder.", "decoder.", "normalizer.", "patch_tokens.", "resampler.")}
     BUILT_ON = {"policy": ()}
 
     def __init__(self, cfg: VIMAConfig):
         nn.Module.__init__(self)
-        if not isinstance(cfg, VIMAConfig):
-            raise TypeError(f"cfg must be a VIMAConfig, got {type(cfg).__name__}")
+        if not isinstance(cfg, self.CONFIG_CLASS):
+            raise TypeError(f"cfg must be a {self.CONFIG_CLASS.__name__}, got {type(cfg).__name__}")
         self.cfg = cfg
         self.encoder = MultimodalEncoder(cfg.object_encoder, cfg.prompt_encoder, cfg.observation)
         self.normalizer = ActionNormalizer(6, (2, 5), "minmax")
         self.decoder = VIMADecoder(cfg.vima, self.normalizer.normalized_dim)
+        self.patch_tokens = None if cfg.vima.observation == "objects" else PatchTokens(
+            cfg.vima, cfg.data.image_size, len(cfg.data.views), cfg.observation.num_end_effectors)
+        self.resampler = Resampler(cfg.vima) if cfg.vima.observation == "resampled" else None
         self._frozen = {name for name, p in self.named_parameters() if not p.requires_grad}
         self._loop: dict[str, Any] | None = None
         self._warned_words: set[tuple[str, ...]] = set()
@@ -183,7 +252,8 @@ class VIMAPolicy(CoTDiffusionPolicy):
     def stage_module(self, stage: str) -> nn.Module:
         if stage not in STAGES:
             raise ValueError(f"VIMA's stages are {list(STAGES)}, got {stage!r}")
-        return nn.ModuleList([self.encoder, self.decoder])
+        return nn.ModuleList([m for m in (self.encoder, self.decoder, self.patch_tokens, self.resampler)
+                              if m is not None])
 
     def prepare_stage(self, stage: str, dataset) -> None:
         """Fit the action bins' range to the training actions (before the first step)."""
@@ -222,6 +292,15 @@ class VIMAPolicy(CoTDiffusionPolicy):
         return action
 
     # ------------------------------------------------------------------ training
+    def observation_tokens(self, rgb, seg, end_effector, object_ids):
+        """Frames (F, V, 3, H, W) -> tokens (F, N, D) and mask (F, N), as `vima.observation` says."""
+        if self.cfg.vima.observation == "objects":
+            return self.encoder.encode_observation(rgb, seg, end_effector, object_ids)
+        tokens = self.patch_tokens(rgb, end_effector)
+        if self.resampler is not None:
+            tokens = self.resampler(tokens)
+        return tokens, torch.ones(tokens.shape[:2], dtype=torch.bool, device=tokens.device)
+
     def _trajectory(self, rgb: list[torch.Tensor], seg: list[torch.Tensor], end_effector: torch.Tensor,
                     object_ids, actions: list[torch.Tensor]):
         """Per sample keyframes (T_b, V, 3, H, W) and past actions (T_b - 1, 6) -> the decoder's
@@ -232,7 +311,7 @@ class VIMAPolicy(CoTDiffusionPolicy):
         flat_rgb, flat_seg = torch.cat(rgb).to(self.device), torch.cat(seg).to(self.device)
         ee = torch.cat([end_effector[b].expand(n) for b, n in enumerate(lengths)]).to(self.device)
         ids = None if object_ids is None else [object_ids[b] for b, n in enumerate(lengths) for _ in range(n)]
-        tokens, mask = self.encoder.encode_observation(flat_rgb, flat_seg, ee, ids)
+        tokens, mask = self.observation_tokens(flat_rgb, flat_seg, ee, ids)
         n, d = tokens.shape[1], tokens.shape[2]
         b = len(rgb)
         obs = tokens.new_zeros(b, t, n, d)
@@ -315,7 +394,9 @@ class VIMAPolicy(CoTDiffusionPolicy):
         """VIMA samples nothing: there are no scheduler configs to load."""
 
     def num_parameters(self) -> dict[str, int]:
-        parts = {"encoder": self.encoder, "decoder": self.decoder}
+        parts = {"encoder": self.encoder, "decoder": self.decoder, "patch_tokens": self.patch_tokens,
+                 "resampler": self.resampler}
+        parts = {k: m for k, m in parts.items() if m is not None}
         return {k: sum(p.numel() for p in m.parameters()) for k, m in parts.items()}
 
 
