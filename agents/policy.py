@@ -112,6 +112,16 @@ class CoTDiffusionPolicy(nn.Module):
         if not isinstance(cfg, self.CONFIG_CLASS):
             raise TypeError(f"cfg must be a {self.CONFIG_CLASS.__name__}, got {type(cfg).__name__}")
         self.cfg = cfg
+        self.build_modules(cfg)
+        # parameters frozen by the config (e.g. a pretrained T5 with freeze_text_encoder) stay frozen
+        self._frozen = {name for name, p in self.named_parameters() if not p.requires_grad}
+        self._loop: dict[str, Any] | None = None
+        self._warned_words: set[tuple[str, ...]] = set()  # sets of unknown prompt words already warned about
+        self.last_subgoal: torch.Tensor | None = None
+        self.last_info: dict[str, float] = {}
+
+    def build_modules(self, cfg: CoTDiffusionConfig) -> None:
+        """The method's modules (a baseline that subclasses this policy builds its own)."""
         self.alignment = AlignmentModel(cfg.alignment_parts())
         self.planner = VisualPlanner(cfg.planner)
         self.planner_ema = make_ema(self.planner, cfg.planner.optim.ema_decay)
@@ -119,12 +129,6 @@ class CoTDiffusionPolicy(nn.Module):
         self.low_level = LowLevelPolicy(cfg.low_level)
         # {sampler: diffusers scheduler config}: the code's settings now; a checkpoint's when loaded
         self.scheduler_configs: dict[str, dict[str, Any]] = samplers.scheduler_configs(cfg.planner)
-        # parameters frozen by the config (e.g. a pretrained T5 with freeze_text_encoder) stay frozen
-        self._frozen = {name for name, p in self.named_parameters() if not p.requires_grad}
-        self._loop: dict[str, Any] | None = None
-        self._warned_words: set[tuple[str, ...]] = set()  # sets of unknown prompt words already warned about
-        self.last_subgoal: torch.Tensor | None = None
-        self.last_info: dict[str, float] = {}
 
     # ------------------------------------------------------------------ training
     @property

@@ -86,22 +86,13 @@ class SuSIEPolicy(CoTDiffusionPolicy):
     STAGE_WEIGHTS = {"planner": ("planner.", "planner_ema."), "low-level": ("low_level.",)}
     BUILT_ON = {"planner": (), "low-level": ()}
 
-    def __init__(self, cfg: SuSIEConfig):
-        nn.Module.__init__(self)
-        if not isinstance(cfg, SuSIEConfig):
-            raise TypeError(f"cfg must be a SuSIEConfig, got {type(cfg).__name__}")
-        self.cfg = cfg
+    def build_modules(self, cfg: SuSIEConfig) -> None:
         self.alignment = None
         self.planner = TextConditionedPlanner(cfg.planner, cfg.prompt_encoder)
         self.planner_ema = make_ema(self.planner, cfg.planner.optim.ema_decay)
         self.planner_ema.requires_grad_(False)
         self.low_level = LowLevelPolicy(cfg.low_level)
         self.scheduler_configs: dict[str, dict[str, Any]] = samplers.scheduler_configs(cfg.planner)
-        self._frozen = {name for name, p in self.named_parameters() if not p.requires_grad}
-        self._loop: dict[str, Any] | None = None
-        self._warned_words: set[tuple[str, ...]] = set()
-        self.last_subgoal: torch.Tensor | None = None
-        self.last_info: dict[str, float] = {}
 
     @property
     def prompt_tokenizer(self):

@@ -224,22 +224,13 @@ class VIMAPolicy(CoTDiffusionPolicy):
     STAGE_WEIGHTS = {"policy": ("encoder.", "decoder.", "normalizer.", "patch_tokens.", "resampler.")}
     BUILT_ON = {"policy": ()}
 
-    def __init__(self, cfg: VIMAConfig):
-        nn.Module.__init__(self)
-        if not isinstance(cfg, self.CONFIG_CLASS):
-            raise TypeError(f"cfg must be a {self.CONFIG_CLASS.__name__}, got {type(cfg).__name__}")
-        self.cfg = cfg
+    def build_modules(self, cfg: VIMAConfig) -> None:
         self.encoder = MultimodalEncoder(cfg.object_encoder, cfg.prompt_encoder, cfg.observation)
         self.normalizer = ActionNormalizer(6, (2, 5), "minmax")
         self.decoder = VIMADecoder(cfg.vima, self.normalizer.normalized_dim)
         self.patch_tokens = None if cfg.vima.observation == "objects" else PatchTokens(
             cfg.vima, cfg.data.image_size, len(cfg.data.views), cfg.observation.num_end_effectors)
         self.resampler = Resampler(cfg.vima) if cfg.vima.observation == "resampled" else None
-        self._frozen = {name for name, p in self.named_parameters() if not p.requires_grad}
-        self._loop: dict[str, Any] | None = None
-        self._warned_words: set[tuple[str, ...]] = set()
-        self.last_subgoal = None
-        self.last_info: dict[str, Any] = {}
 
     @property
     def device(self) -> torch.device:
