@@ -17,13 +17,18 @@ from eval.policies import POLICY_KINDS, PolicyError, PolicySpec, load_run_policy
 
 
 def test_the_registered_methods_are_trains_choices():
-    assert METHODS.names() == ("cotd",)
+    assert METHODS.names() == ("cotd", "susie", "vima", "gato", "flamingo")
     cotd = get_method("cotd")
     assert cotd.policy_class is CoTDiffusionPolicy and cotd.stages == STAGES
-    with pytest.raises(ValueError, match=r"unknown method 'vima'; registered: \['cotd'\]"):
-        get_method("vima")
+    with pytest.raises(ValueError, match=r"unknown method 'rt1'; registered: \['cotd', 'susie', 'vima', 'gato', "
+                                         r"'flamingo'\]"):
+        get_method("rt1")
     with pytest.raises(SystemExit):
-        train.parse_args(["--method", "vima"])
+        train.parse_args(["--method", "rt1"])
+    for name in METHODS:  # every method's config is its policy's, and its acting stage one of its stages
+        m = get_method(name)
+        assert m.policy_class.CONFIG_CLASS is m.config_class and m.acting_stage in m.stages
+        assert set(m.policy_class.STAGE_PART) >= set(m.stages)
     assert train.parse_args([]).method == "cotd"
 
 
@@ -44,12 +49,12 @@ def test_runs_are_found_by_their_policys_age_and_loaded_by_their_method(tmp_path
     with pytest.raises(FileNotFoundError, match="no trained run under"):
         latest_run(tmp_path)
     old = fake_run(tmp_path, "cotd-b", None, 1_000)
-    new = fake_run(tmp_path, "cotd-a", {"method": "vima", "seeds": {}}, 2_000)
+    new = fake_run(tmp_path, "cotd-a", {"method": "rt1", "seeds": {}}, 2_000)
     (tmp_path / "unfinished").mkdir()  # no policy: not a trained run
     assert trained_runs(tmp_path) == [old, new] and latest_run(tmp_path) == new
     assert run_method(old) == "cotd" and run_method(old / "policy") == "cotd"  # runs from before methods were kept
-    assert run_method(new / "policy") == "vima"
-    with pytest.raises(ValueError, match=r"unknown method 'vima'; registered: \['cotd'\]"):
+    assert run_method(new / "policy") == "rt1"
+    with pytest.raises(ValueError, match=r"unknown method 'rt1'; registered: \['cotd', "):
         load_run_policy(PolicySpec("cotd", run=str(new)))
     name = new_run_dir("cotd", tmp_path, now=0)
     name.mkdir()
