@@ -88,6 +88,28 @@ def test_history_fields_are_the_trajectory_so_far(full, dataset):
             assert torch.equal(s["history_actions"][-1], full[i - 1]["action"])
 
 
+def test_a_shorter_trajectory_reads_the_same_alone_and_padded_in_a_batch(dataset):
+    """Left-padding a short trajectory to a batch's longest changes nothing of its prediction
+    (the same step embeddings, padding never attended to): training batches mean what acting does."""
+    policy = make_policy(dataset).eval()
+    steps = [int(dataset[i]["step"]) for i in range(len(dataset))]
+    short, long = steps.index(1), steps.index(max(steps))
+    assert max(steps) > 1
+
+    def query_output(indices):
+        b = collate([dataset[i] for i in indices])
+        ids = [[int(k) for k in o] for o in b["objects"]]
+        obs, mask, acts, lengths = policy._trajectory(list(b["history_rgb"]), list(b["history_seg"]),
+                                                      torch.as_tensor(b["end_effector"]), ids,
+                                                      list(b["history_actions"]))
+        prompt, prompt_mask = policy.encoder.encode_prompt(list(b["prompt"]))
+        return policy.decoder(obs, mask, acts, prompt, prompt_mask, lengths)
+
+    with torch.no_grad():
+        alone, batched = query_output([short]), query_output([long, short])
+    assert torch.allclose(alone[0], batched[1], atol=1e-5)
+
+
 def test_loss_falls_and_the_bins_are_learnt(dataset, batch):
     policy = make_policy(dataset)
     module = policy.set_stage("policy")

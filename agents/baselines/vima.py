@@ -181,22 +181,28 @@ class VIMADecoder(nn.Module):
                                    for dim in range(6))
 
     def forward(self, obs: torch.Tensor, obs_mask: torch.Tensor, actions: torch.Tensor,
-                prompt: torch.Tensor, prompt_mask: torch.Tensor) -> torch.Tensor:
+                prompt: torch.Tensor, prompt_mask: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
         """obs (B, T, N, D) object tokens of x_0..x_{T-1} with mask (B, T, N); actions (B, T-1, A)
-        normalised a_1..a_{T-1}; prompt tokens (B, L, D) with mask (B, L) -> the query's output
-        at the last step (B, D), which predicts a_T."""
+        normalised a_1..a_{T-1}; prompt tokens (B, L, D) with mask (B, L); `lengths` (B,): each
+        trajectory's steps, a shorter one left-padded (its first T - length steps are not read)
+        -> the query's output at the last step (B, D), which predicts a_T."""
         b, t, n, d = obs.shape
         if t > self.cfg.max_steps:
             raise ValueError(f"a trajectory of {t} steps; vima.max_steps is {self.cfg.max_steps}")
+        lengths = torch.full((b,), t, device=obs.device) if lengths is None else lengths.to(obs.device)
+        pad = (t - lengths)[:, None]
+        position = torch.arange(t, device=obs.device)[None]
+        valid = position >= pad  # (B, T): the steps that are the trajectory's
         acts = self.action_embed(actions) if actions.shape[1] else obs.new_zeros(b, 0, d)
         acts = torch.cat([acts, obs.new_zeros(b, 1, d)], dim=1)  # the last step's action is what is asked
-        steps = self.step_embed(torch.arange(t, device=obs.device))[None, :, None]
+        steps = self.step_embed((position - pad).clamp(min=0))[:, :, None]  # each step's own index
         kinds = self.kind_embed.weight
         tokens = torch.cat([obs + kinds[OBS], self.query.expand(b, t, 1, d) + kinds[QUERY],
                             acts[:, :, None] + kinds[ACTION]], dim=2) + steps  # (B, T, N + 2, D)
         mask = torch.cat([obs_mask, torch.ones(b, t, 1, dtype=torch.bool, device=obs.device),
                           torch.ones(b, t, 1, dtype=torch.bool, device=obs.device)], dim=2)
         mask[:, -1, -1] = False  # a_T is not known
+        mask &= valid[:, :, None]  # padding steps are never attended to
         x, x_mask = tokens.reshape(b, t * (n + 2), d), mask.reshape(b, t * (n + 2))
         if self.cfg.prompt_in == "prefix":
             lead = prompt.shape[1] + 1
@@ -295,8 +301,8 @@ class VIMAPolicy(CoTDiffusionPolicy):
     def _trajectory(self, rgb: list[torch.Tensor], seg: list[torch.Tensor], end_effector: torch.Tensor,
                     object_ids, actions: list[torch.Tensor]):
         """Per sample keyframes (T_b, V, 3, H, W) and past actions (T_b - 1, 6) -> the decoder's
-        padded inputs: obs (B, T, N, D), mask (B, T, N), normalised actions (B, T - 1, A). Shorter
-        trajectories are left-padded with masked steps."""
+        padded inputs: obs (B, T, N, D), mask (B, T, N), normalised actions (B, T - 1, A) and the
+        lengths (B,). Shorter trajectories are left-padded (the decoder masks those steps)."""
         lengths = [len(r) for r in rgb]
         t = max(lengths)
         flat_rgb, flat_seg = torch.cat(rgb).to(self.device), torch.cat(seg).to(self.device)
@@ -315,10 +321,7 @@ class VIMAPolicy(CoTDiffusionPolicy):
             if length > 1:
                 acts[i, t - length:] = self.normalizer.normalize(actions[i].to(self.device))
             start += length
-        # a left-padded step has no object: let its tokens see themselves only (they are never read)
-        empty = ~obs_mask.any(dim=2)
-        obs_mask[..., 0] |= empty
-        return obs, obs_mask, acts
+        return obs, obs_mask, acts, torch.tensor(lengths, device=self.device)
 
     def forward(self, batch: Mapping[str, Any], stage: str,
                 generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
@@ -326,10 +329,10 @@ class VIMAPolicy(CoTDiffusionPolicy):
         self.stage_module(stage)
         object_ids = [[int(i) for i in o] for o in batch["objects"]] if "objects" in batch else None
         end_effector = torch.as_tensor(batch["end_effector"]).reshape(-1)
-        obs, obs_mask, acts = self._trajectory(list(batch["history_rgb"]), list(batch["history_seg"]), end_effector,
-                                               object_ids, list(batch["history_actions"]))
+        obs, obs_mask, acts, lengths = self._trajectory(list(batch["history_rgb"]), list(batch["history_seg"]),
+                                                        end_effector, object_ids, list(batch["history_actions"]))
         prompt, prompt_mask = self.encoder.encode_prompt(list(batch["prompt"]))
-        logits = self.decoder.logits(self.decoder(obs, obs_mask, acts, prompt, prompt_mask))
+        logits = self.decoder.logits(self.decoder(obs, obs_mask, acts, prompt, prompt_mask, lengths))
         target = self.to_bins(batch["action"].to(self.device))
         losses = [F.cross_entropy(lg, target[:, k]) for k, lg in enumerate(logits)]
         loss = torch.stack(losses).sum()
@@ -362,7 +365,7 @@ class VIMAPolicy(CoTDiffusionPolicy):
         loop["rgb"].append(o["rgb"][0])
         loop["seg"].append(o["seg"][0])
         past = torch.stack(loop["actions"]) if loop["actions"] else torch.zeros(0, 6, device=self.device)
-        obs_tokens, obs_mask, acts = self._trajectory(
+        obs_tokens, obs_mask, acts, _ = self._trajectory(
             [torch.stack(loop["rgb"])], [torch.stack(loop["seg"])], o["end_effector"], o["object_ids"], [past])
         h = self.decoder(obs_tokens, obs_mask, acts, loop["prompt"], loop["prompt_mask"])
         bins = torch.stack([lg.argmax(-1) for lg in self.decoder.logits(h)], dim=1)
