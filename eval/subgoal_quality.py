@@ -86,6 +86,7 @@ import torch
 
 from agents.planner import images_to_model
 from agents.policy import CoTDiffusionPolicy
+from agents.runs import run_method
 from agents.samplers import SAMPLERS
 from cotd_maniskill.dataset import KeyframeDataset, residual_mask
 from cotd_maniskill.demo_format import DemoFileError
@@ -303,6 +304,10 @@ def prepare(policy_dir, data: Sequence[str], k: int, settings: Sequence[SamplerS
     inception = InceptionFeatures(fid_weights, device) if fid_weights is not None else None
     if (Path(policy_dir) / "config.json").is_file():
         check_checkpoint(Path(policy_dir))  # a damaged file is named before anything is sampled
+    method = run_method(policy_dir)
+    if method != "cotd":  # the condition built here is CoTDiffusion's (frozen_condition, grounding maps)
+        raise PolicyError(f"{policy_dir}: a {method} run; eval.subgoal_quality measures CoTDiffusion's subgoals "
+                          f"(end-to-end methods draw none; SuSIE's are not measured here yet)")
     policy = CoTDiffusionPolicy.from_pretrained(policy_dir, device=device)
     policy.eval()
     cfg = policy.cfg

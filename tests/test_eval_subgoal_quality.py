@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import importlib.util
 import json
+import shutil
 import math
 import os
 
@@ -262,6 +263,17 @@ def test_a_damaged_checkpoint_is_named(trained, tmp_path, capsys):
         sq.main(["--policy", str(broken), "--data", str(data), "--out", str(tmp_path / "out")])
     assert err.value.code == 1
     assert f"{weights}: damaged weights file" in capsys.readouterr().err
+
+
+def test_a_run_of_another_method_is_refused_naming_it(trained, tmp_path, capsys):
+    data, policy = trained
+    other = tmp_path / "run"
+    shutil.copytree(policy.parent, other)
+    manifest = json.loads((other / "data.json").read_text())
+    (other / "data.json").write_text(json.dumps({**manifest, "method": "vima"}))
+    with pytest.raises(SystemExit) as err:
+        sq.main(["--policy", str(other / "policy"), "--data", str(data), "--out", str(tmp_path / "out")])
+    assert err.value.code == 1 and "a vima run; eval.subgoal_quality measures CoTDiffusion's subgoals" in capsys.readouterr().err
 
 
 def test_mismatched_resolution(trained, tmp_path, capsys):
