@@ -1,6 +1,7 @@
 """SweepWithoutExceeding-v1 (`tasks.sweep_without_exceeding`): success rules on hand-made
-scenes, the oracle's two-layer sweep, a restored scene after a latched failure,
-the prompt, levels and the task's own bad input. What every task keeps (oracle solves,
+scenes, the oracle's two-layer sweep, seeds it once gave up on and its two-stroke approach on a
+recorded scene, a restored scene after a latched failure, the prompt, levels and the task's own
+bad input. What every task keeps (oracle solves,
 determinism, state round trip, levels, sizes) is tested in tests/test_tasks.py.
 
 Two envs are built for the module (train and L3, default size) plus one at a larger size for a
@@ -25,7 +26,17 @@ from tasks.sweep_without_exceeding import (
     QUANTIFIERS,
     SweepWithoutExceeding,
 )
-from tasks.sweep_without_exceeding.scene import BLOCK_HALF, X_OPEN, Y_INNER
+from tasks.sweep_without_exceeding.oracle import (
+    FRONT_MARGIN,
+    PHI_MAX_RUN,
+    RUN_MARGIN,
+    ZONE_MARGIN,
+    BlockState,
+    pattern_slots,
+    search_plan,
+    staged_plan,
+)
+from tasks.sweep_without_exceeding.scene import BLOCK_HALF, X_OPEN, Y_INNER, Layout, block_extent
 
 TASK = SweepWithoutExceeding.TASK_ID
 
@@ -258,6 +269,46 @@ def test_oracle_sweeps_two_layers():
         assert executed(r) == 4
     finally:
         e.close()
+
+
+def test_oracle_solves_seeds_it_once_gave_up_on():
+    """Seeds 500002 and 500037 at size 5 ("three"): the two lane blocks used to land a few mm
+    inside their lanes (a stale model of the blade's drift and of the block's overshoot), which
+    left no clear stroke into the channel between them."""
+    e = make_task_env(TASK, level="L1", size=5, camera_size=32)
+    try:
+        for seed in (500002, 500037):
+            r = run_oracle(e, seed)
+            assert r.success, (seed, r.failure)
+    finally:
+        e.close()
+
+
+#: A scene from seed 1000003 (L1, size 5, "three") after its first stroke: target_0 in the left
+#: lane; no target has a clear stroke into the right lane (target_2 is turned the wrong way for
+#: its clear side, the others are too steep or blocked). Rectangle centre, line_x, block poses.
+STAGED_SCENE = ((0.02448, 0.07807), 0.00864, {
+    "target_0": (-0.00425, 0.11634, -2.6240), "target_1": (-0.21778, 0.18463, -0.3477),
+    "target_2": (-0.23865, 0.05172, 0.1879), "target_3": (-0.26246, -0.00419, -2.7149),
+    "target_4": (-0.21664, -0.02171, 1.6789), "distractor_0": (-0.25733, -0.19868, -0.3227),
+    "distractor_1": (-0.03888, -0.20216, -0.3967), "distractor_2": (-0.18439, -0.15333, -3.0108),
+    "distractor_3": (-0.14417, -0.06202, 0.2642), "distractor_4": (-0.26061, 0.26255, 2.9024)})
+
+
+def test_two_stroke_approach_when_no_single_stroke_plan_exists():
+    center, line_x, poses = STAGED_SCENE
+    layout = Layout(center, line_x)
+    blocks = {n: BlockState(n, np.array([x, y]), yaw) for n, (x, y, yaw) in poses.items()}
+    slots = pattern_slots(layout, 3, False)
+    to_sweep = ["target_1", "target_2", "target_3", "target_4"]
+    search = dict(phi_max=PHI_MAX_RUN, margin_in=ZONE_MARGIN, deepest=layout.line_near - FRONT_MARGIN)
+    assert search_plan(layout, blocks, to_sweep, 2, slots, [1, 2], {"target_0"}, RUN_MARGIN, **search) is None
+    plan = staged_plan(layout, blocks, to_sweep, 2, slots, [1, 2], {"target_0"}, to_sweep, **search)
+    assert plan is not None and len(plan) == 3
+    staging, into_lane = plan[0], plan[1]
+    assert layout.local(staging.target)[0] + block_extent(staging.yaw) < X_OPEN  # set up outside the rectangle
+    assert into_lane.block == staging.block and into_lane.slot == 1
+    assert {plan[1].slot, plan[2].slot} == {1, 2}
 
 
 # --------------------------------------------------------------------------------------------- #

@@ -134,7 +134,9 @@ class SweepWithoutExceeding(LongHorizonTask):
     **Subgoals:**
     - one keyframe per stroke: after the i-th stroke i target blocks lie in the zone, in the
       oracle's pattern (lanes at y = +-4 cm first, then the channel between them, the deeper
-      layer first; at L3 the centre first, then the lanes beside it, all against the line)
+      layer first; at L3 the centre first, then the lanes beside it, all against the line);
+      where no plan of single strokes exists, the oracle first sets a block up square in front
+      of the rectangle, a keyframe that adds no block to the zone
     """
 
     TASK_ID = "SweepWithoutExceeding-v1"

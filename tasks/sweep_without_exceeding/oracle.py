@@ -8,7 +8,9 @@ already in the zone (the blade, 6 cm wide, stops behind blocks beside the lane; 
 runs on between them). A stroke is planned only if the corridors swept by the blade (from where
 it is lowered to where it stops) and by the block are clear of every other block and of the bars,
 with margins; the order of blocks and their slots are searched for depth first, from the current
-scene at every step (closed loop).
+scene at every step (closed loop). Where no such plan exists (a block turned the wrong way for the
+side of it that is clear, or whose stroke would be too steep or blocked), the oracle takes two
+strokes for one block (`staged_plan`): the first sets it up square in front of the open side.
 
 Two properties of the shared primitives shape the strokes (see the report of this task):
 
@@ -19,8 +21,8 @@ Two properties of the shared primitives shape the strokes (see the report of thi
   pivots about the corner that meets the blade, towards the blade's middle; the other way it
   slides off the blade's end), which leaves the block square to the blade; the sideways shift
   of that pivot is predicted and aimed off (`stroke_shift`);
-- mplib's screw motions drift sideways (a few mm over a 15 cm angled stroke) and the block
-  overshoots a little at an angle: both are compensated, and the planning margins cover the rest.
+- mplib's screw motions drift sideways (a few mm over a 15 cm angled stroke): it is compensated
+  (`StrokeModel`), and the planning margins cover the rest.
 
 Everything here but `SweepOracle` is pure numpy.
 """
@@ -28,6 +30,7 @@ Everything here but `SweepOracle` is pure numpy.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -90,17 +93,10 @@ ZONE_DEPTH_FOR = {1: ZONE_DEPTH_RANGE, 2: ZONE_DEPTH_RANGE, 3: (0.052, 0.090), 4
 #: Sideways shift of a block turned by phi (relative to the blade) when the blade squares it:
 #: the block pivots about the corner it is met at, towards the blade's middle if the blade sits
 #: on the side the block is turned away from (the only side allowed beyond PHI_EITHER_SIDE; the
-#: other way it slides off the blade's end). Measured: about PIVOT_FACTOR of the pure pivot,
-#: plus a sideways drift of the blade's path (mplib's screw motions) of DRIFT_PER_RAD_M per
-#: radian of stroke angle per metre of stroke and a constant LATERAL_BIAS; the block ends
-#: ALONG_BIAS per radian of stroke angle beyond where the blade leaves it.
+#: other way it slides off the blade's end). Measured: about PIVOT_FACTOR of the pure pivot
+#: (plus the blade's drift, `StrokeModel`).
 PIVOT_FACTOR = 0.6
 PHI_EITHER_SIDE = np.deg2rad(12)
-DRIFT_PER_RAD_M = 0.07
-LATERAL_BIAS = -0.001
-ALONG_BIAS = 0.012
-ALONG_BIAS_MAX = 0.0035  # (measured up to 0.3 rad)
-ALONG_BIAS_LENGTH = 0.08  # shorter strokes overshoot proportionally less
 #: Edge pushes only for blocks met at most this far from square (beyond, the corner meets the
 #: blade first and the block may spin off the blade's end): when sampling, at run time.
 PHI_MAX_SAMPLE = np.deg2rad(20)
@@ -117,7 +113,42 @@ MAX_STROKE_ANGLE = np.deg2rad(32)
 L3_MAX_STROKE_ANGLE = np.deg2rad(20)  # L3: straighter, so that blocks end square to the line
 DEPTH_RESOLUTION = 0.002  # of the search for the deepest clear stroke
 SEARCH_BUDGET = 3000  # stroke evaluations per plan search
+#: The two-stroke approach, when no plan of single strokes exists (`staged_plan`): a first
+#: stroke sets a block up square in front of the open side, its leading face this far short of
+#: it (the other blocks' strokes may need the room nearer the rectangle), so that the second
+#: stroke meets it nearly square (the blade on either side of it) and runs nearly straight.
+STAGING_GAPS = (0.04, 0.07)
+STAGING_CLEARANCE = 0.01  # a staged block's footprint stays this far short of the open side
+STAGING_BUDGET = 300  # stroke evaluations per search for the rest of a staged plan
 SLOT_BRANCHING = 3  # the search tries the next this many free slots (in pattern order) at each step
+
+
+@dataclass(frozen=True)
+class StrokeModel:
+    """Where a stroke leaves its block, beyond the pivot: the blade's path drifts sideways
+    (mplib's screw motions) by drift_per_rad_m per radian of stroke angle per metre of stroke
+    plus lateral_bias; the block ends min(along_bias_max, along_bias * |angle|) beyond where the
+    blade leaves it (proportionally less on strokes shorter than along_bias_length)."""
+
+    drift_per_rad_m: float
+    lateral_bias: float = 0.0
+    along_bias: float = 0.0
+    along_bias_max: float = 0.0
+    along_bias_length: float = 0.08
+
+    def overshoot(self, ang: float, length: float) -> float:
+        return min(self.along_bias_max, self.along_bias * abs(ang)) * min(1.0, length / self.along_bias_length)
+
+
+#: The oracle's model, fitted to 255 of its strokes (angles up to 33 degrees, L1 and L3): the
+#: landings' sideways error has sd 1.3 mm (at most 5 mm) and no bias; along the stroke the block
+#: ends where the blade leaves it (mean -0.1 mm, sd 0.7 mm).
+RUN_MODEL = StrokeModel(drift_per_rad_m=0.045)
+#: The episode sampler's model, the one its episodes were first sampled with (kept so that a
+#: seed's scene stays the same; the sampler's margins are wide enough for the difference). It
+#: predicts an overshoot at an angle that blocks do not show (they end 1.5-3.6 mm short of it)
+#: and a drift about 1.5 times too large (up to ~5 mm off at 30 degrees).
+SAMPLE_MODEL = StrokeModel(drift_per_rad_m=0.07, lateral_bias=-0.001, along_bias=0.012, along_bias_max=0.0035)
 
 
 @dataclass
@@ -128,6 +159,7 @@ class Slot:
     max_angle: float = MAX_STROKE_ANGLE  # steepest stroke (from +x) into it
     nominal_min: float | None = None  # shallowest when sampling (the pattern's depth, less slack)
     nominal: float | None = None  # the pattern's leading face (square blocks, nominal margins)
+    staging: bool = False  # a spot in front of the open side, not in the zone (`staged_plan`)
 
 
 @dataclass
@@ -147,7 +179,10 @@ class Stroke:
 
 def pattern_slots(layout: Layout, k: int, l3: bool) -> list[Slot]:
     """The oracle's slots for k blocks in an episode's layout, in their preferred order."""
-    rear = X_OPEN + REAR_MARGIN + 2 * block_extent(MAX_STROKE_ANGLE)  # shallowest, at any stroke angle
+    # shallowest leading faces: of a square block (a stroke's own angle may ask for deeper, see
+    # `_plan_with_offset`); when sampling, of a block turned by any stroke angle
+    square_rear = X_OPEN + REAR_MARGIN + 2 * BLOCK_HALF
+    rear = X_OPEN + REAR_MARGIN + 2 * block_extent(MAX_STROKE_ANGLE)
     if l3:
         front = layout.line_near - L3_FRONT_MARGIN
         lowest = layout.line_near - L3_FRONT_MIN
@@ -155,11 +190,12 @@ def pattern_slots(layout: Layout, k: int, l3: bool) -> list[Slot]:
     # the pack sits in the middle of the depth it does not need
     need = ZONE_DEPTH_FOR[k][0] if k > 2 else rear - X_OPEN + FRONT_MARGIN
     front = layout.line_near - FRONT_MARGIN - max(0.0, layout.zone_depth - need) / 2
-    shallowest = min(rear, front)
+    shallowest, shallowest_sampled = min(square_rear, front), min(rear, front)
     out = []
     for y, layer, nested in LANE_PATTERNS[k]:
         nominal = front - layer * (2 * BLOCK_HALF + SAMPLE_ZONE_MARGIN) - (SAMPLE_ZONE_MARGIN if nested else 0.0)
-        out.append(Slot(y, front, shallowest, MAX_STROKE_ANGLE, max(shallowest, nominal - NOMINAL_SLACK), nominal))
+        out.append(Slot(y, front, shallowest, MAX_STROKE_ANGLE, max(shallowest_sampled, nominal - NOMINAL_SLACK),
+                        nominal))
     return out
 
 
@@ -180,7 +216,7 @@ def edge_offset(phi: float) -> float:
     return ROD_BUMP + block_extent(phi) + EDGE_CLEARANCE
 
 
-def stroke_shift(phi: float, s: float, ang: float, length: float) -> float:
+def stroke_shift(phi: float, s: float, ang: float, length: float, model: StrokeModel = RUN_MODEL) -> float:
     """Predicted sideways shift (along the stroke's left normal) of the block's end point from
     the stroke's line: the pivot as the blade (its centre s along the normal from the block)
     squares a block met turned by phi (modulo a quarter turn), and the blade's drift."""
@@ -188,7 +224,7 @@ def stroke_shift(phi: float, s: float, ang: float, length: float) -> float:
     pivot = 0.0
     if s != 0.0:
         pivot = -np.sign(phi) * BLOCK_HALF * (1 - np.cos(phi) + abs(np.sin(phi))) * PIVOT_FACTOR
-    return float(pivot + DRIFT_PER_RAD_M * ang * length + LATERAL_BIAS)
+    return float(pivot + model.drift_per_rad_m * ang * length + model.lateral_bias)
 
 
 def _aim(layout: Layout, b: np.ndarray, front: float, lane: float, shift_of):
@@ -246,20 +282,31 @@ def plan_stroke(layout: Layout, blk: BlockState, slot: Slot, others: list[BlockS
 def _plan_with_offset(layout: Layout, blk: BlockState, slot: Slot, obstacles, s: float, phi_max: float,
                       adapt_any: bool = False, sampling: bool = False) -> Stroke | None:
     """The deepest stroke (leading face between the slot's front_min and front_max) with the
-    blade's centre `s` to the left of the block's line; None if even the shallowest is blocked."""
-    best = _build_stroke(layout, blk, slot.lane, slot.front_max, obstacles, s, phi_max, slot.max_angle)
+    blade's centre `s` to the left of the block's line; None if even the shallowest is blocked.
+    `sampling`: as the episode sampler plans (its depths and its stroke model)."""
+    model = SAMPLE_MODEL if sampling else RUN_MODEL
+
+    def build(front: float):
+        return _build_stroke(layout, blk, slot.lane, front, obstacles, s, phi_max, slot.max_angle, model,
+                             slot.staging)
+
+    best = build(slot.front_max)
     if isinstance(best, Stroke):
         return best
     if best is not BLOCKED_IN_ZONE and not adapt_any:
         return None
     lo = slot.nominal_min if sampling and slot.nominal_min is not None else slot.front_min
-    best = _build_stroke(layout, blk, slot.lane, lo, obstacles, s, phi_max, slot.max_angle)
+    # a block turned with the stroke reaches further back: its shallowest front is deeper
+    aimed = _aim(layout, blk.xy, lo, slot.lane, lambda ang, length: stroke_shift(blk.yaw - ang, s, ang, length, model))
+    if aimed is not None:
+        lo = max(lo, X_OPEN + REAR_MARGIN + 2 * block_extent(aimed[3]) + 1e-6)
+    best = build(lo)
     if not isinstance(best, Stroke):
         return None
     hi = slot.front_max
     while hi - lo > DEPTH_RESOLUTION:  # deeper is blocked by a block already in the zone
         mid = (lo + hi) / 2
-        st = _build_stroke(layout, blk, slot.lane, mid, obstacles, s, phi_max, slot.max_angle)
+        st = build(mid)
         if not isinstance(st, Stroke):
             hi = mid
         else:
@@ -271,14 +318,16 @@ BLOCKED_IN_ZONE = object()  # _build_stroke: the stroke would touch a block alre
 
 
 def _build_stroke(layout: Layout, blk: BlockState, lane: float, front: float, obstacles, s: float,
-                  phi_max: float, max_angle: float = MAX_STROKE_ANGLE):
+                  phi_max: float, max_angle: float = MAX_STROKE_ANGLE, model: StrokeModel = RUN_MODEL,
+                  staging: bool = False):
     """The stroke that leaves the block's leading face at `front` in `lane`, if it is clear:
-    a Stroke, BLOCKED_IN_ZONE, or None (blocked otherwise)."""
+    a Stroke, BLOCKED_IN_ZONE, or None (blocked otherwise). The block ends in the zone, or with
+    `staging` clear in front of the open side."""
     b = blk.xy
     extra = ROD_EXTRA if s == 0.0 else 0.0
 
     def shift_of(ang, length):
-        return stroke_shift(blk.yaw - ang, s, ang, length)
+        return stroke_shift(blk.yaw - ang, s, ang, length, model)
 
     aimed = _aim(layout, b, front, lane, shift_of)
     if aimed is None:
@@ -288,7 +337,10 @@ def _build_stroke(layout: Layout, blk: BlockState, lane: float, front: float, ob
         return None
     tl = layout.local(t)
     e = block_extent(ang)
-    if (tl[0] - e < X_OPEN + REAR_MARGIN - 1e-6 or tl[0] + e > layout.line_near - 1e-6
+    if staging:
+        if tl[0] + e > X_OPEN - STAGING_CLEARANCE:
+            return None
+    elif (tl[0] - e < X_OPEN + REAR_MARGIN - 1e-6 or tl[0] + e > layout.line_near - 1e-6
             or abs(tl[1]) + e > Y_INNER - SIDE_MARGIN):
         return None
     n = perpendicular(d)
@@ -300,8 +352,7 @@ def _build_stroke(layout: Layout, blk: BlockState, lane: float, front: float, ob
     shift = shift_of(ang, along)
     end = b + along * d  # where the stroke's line is abreast of the block's end
     pose0 = b + s * n - (h0 + BLADE_HALF_THICK + PUSH_CLEARANCE) * d
-    overshoot = min(ALONG_BIAS_MAX, ALONG_BIAS * abs(ang)) * min(1.0, along / ALONG_BIAS_LENGTH)
-    pose1 = end + s * n - (BLOCK_HALF + BLADE_HALF_THICK + extra + overshoot) * d
+    pose1 = end + s * n - (BLOCK_HALF + BLADE_HALF_THICK + extra + model.overshoot(ang, along)) * d
     if not (WORKSPACE.contains(pose0, 0.001) and WORKSPACE.contains(pose1, 0.001)):
         return None
     # the block: turned as it starts until the blade squares it (and shifts it sideways), then
@@ -439,53 +490,87 @@ class SweepOracle:
             return None
         g = env.block_states()
         f = env.zone_flags(g)
-        l3 = env.level == "L3"
         names = env.block_names
         blocks = {n: BlockState(n, g["xy"][i].copy(), float(g["yaw"][i])) for i, n in enumerate(names)}
-        in_zone = {n for i, n in enumerate(names) if f["in_zone"][i]}
-        targets_in = [n for n in env.target_names if n in in_zone]
-        done = [n for n in targets_in if f["lined_up"][names.index(n)] or not l3]
-        forced = frozenset(n for n in targets_in if n not in done)
-        k = env.num_to_sweep
-        picks = k - len(done)
-        if picks <= 0:
-            return None
-        layout = env.layout
-        slots = pattern_slots(layout, k, l3)
-        free = list(range(len(slots)))
-        for n in done:  # the slots that swept blocks already hold
-            if not free:
-                break
-            p = layout.local(blocks[n].xy)
-            dists = [np.hypot(slots[i].nominal - BLOCK_HALF - p[0], slots[i].lane - p[1]) for i in free]
-            j = int(np.argmin(dists))
-            if dists[j] <= POSITION_TOLERANCE:
-                free.pop(j)
-        candidates = [n for n in env.target_names if n not in done]
         # a stroke that left every block where it was (the primitive failed) is not tried again
         if self.last is not None:
             key, before = self.last
             moved = max(np.linalg.norm(blocks[n].xy - xy) for n, xy in before.items())
             if moved < 0.002:
                 self.banned.add(key)
-        banned = frozenset(self.banned)
-        plan = None
-        deepest = None if l3 else layout.line_near - FRONT_MARGIN
-        preferred = [(s["block"], s["slot"]) for s in env.episode.extra["plan"]
-                     if s["block"] in candidates]
-        for variants in (False, True):
-            plan = search_plan(layout, blocks, candidates, picks, slots, free, in_zone, RUN_MARGIN,
-                               forced=forced, variants=variants, banned=banned, preferred=preferred,
-                               phi_max=PHI_MAX_RUN, margin_in=ZONE_MARGIN, deepest=deepest)
-            if plan is not None:
-                break
-        if plan is None:  # no complete plan: make what progress one stroke can
-            plan = search_plan(layout, blocks, candidates, 1, slots, free, in_zone, RUN_MARGIN,
-                               forced=forced if len(forced) <= 1 else frozenset(), variants=True, banned=banned,
-                               phi_max=PHI_MAX_RUN, margin_in=ZONE_MARGIN, deepest=deepest)
+        plan = plan_next(env.layout, blocks, {n for i, n in enumerate(names) if f["in_zone"][i]},
+                         {n for i, n in enumerate(names) if f["lined_up"][i]}, env.target_names,
+                         env.num_to_sweep, env.level == "L3", frozenset(self.banned),
+                         [(s["block"], s["slot"]) for s in env.episode.extra["plan"]])
         if not plan:
             self.last = None
             return None
         st = plan[0]
         self.last = (stroke_key(st), {n: b.xy.copy() for n, b in blocks.items()})
         return st.action()
+
+
+def plan_next(layout: Layout, blocks: dict[str, BlockState], in_zone: set[str], lined_up: set[str],
+              target_names: list[str], k: int, l3: bool, banned: frozenset = frozenset(),
+              preferred: list[tuple[str, int]] = ()) -> list[Stroke] | None:
+    """The oracle's plan from a scene (pure numpy): strokes for the targets still to sweep, the
+    first of them the next action; None when there is nothing (more) to do or no stroke is clear."""
+    targets_in = [n for n in target_names if n in in_zone]
+    done = [n for n in targets_in if n in lined_up or not l3]
+    forced = frozenset(n for n in targets_in if n not in done)
+    picks = k - len(done)
+    if picks <= 0:
+        return None
+    slots = pattern_slots(layout, k, l3)
+    free = list(range(len(slots)))
+    for n in done:  # the slots that swept blocks already hold
+        if not free:
+            break
+        p = layout.local(blocks[n].xy)
+        dists = [np.hypot(slots[i].nominal - BLOCK_HALF - p[0], slots[i].lane - p[1]) for i in free]
+        j = int(np.argmin(dists))
+        if dists[j] <= POSITION_TOLERANCE:
+            free.pop(j)
+    candidates = [n for n in target_names if n not in done]
+    deepest = None if l3 else layout.line_near - FRONT_MARGIN
+    preferred = [p for p in preferred if p[0] in candidates]
+    search = dict(forced=forced, banned=banned, phi_max=PHI_MAX_RUN, margin_in=ZONE_MARGIN, deepest=deepest)
+    for variants in (False, True):
+        plan = search_plan(layout, blocks, candidates, picks, slots, free, in_zone, RUN_MARGIN, variants=variants,
+                           preferred=preferred, **search)
+        if plan is not None:
+            return plan
+    plan = staged_plan(layout, blocks, [c for c in candidates if c not in in_zone], picks, slots, free, in_zone,
+                       candidates, **search)
+    if plan is not None:
+        return plan
+    # no complete plan: make what progress one stroke can
+    search["forced"] = forced if len(forced) <= 1 else frozenset()
+    return search_plan(layout, blocks, candidates, 1, slots, free, in_zone, RUN_MARGIN, variants=True, **search)
+
+
+def staged_plan(layout: Layout, blocks: dict[str, BlockState], to_stage: list[str], n_picks: int,
+                slots: list[Slot], free: list[int], inside: set[str], candidates: list[str],
+                banned: frozenset = frozenset(), **search) -> list[Stroke] | None:
+    """The two-stroke approach: a plan whose first stroke sets a block (from `to_stage`) up in
+    front of the open side, square and on the lane of one of the next free slots, and whose
+    other n_picks strokes (`search_plan`, that block's into the slot tried first) follow."""
+    for i in free[:SLOT_BRANCHING]:
+        for c in sorted(to_stage, key=lambda c: _approach_cost(layout, blocks[c], slots[i])):
+            # on the slot's lane, or on the way there from straight ahead of the block (a block
+            # turned the wrong way for the side of it that is clear is squared by a straight stroke)
+            y = float(layout.local(blocks[c].xy)[1])
+            lanes = (slots[i].lane, (slots[i].lane + y) / 2, y)
+            for lane, gap in itertools.product(lanes, STAGING_GAPS):
+                spot = Slot(lane, X_OPEN - gap, X_OPEN - gap, staging=True)
+                first = plan_stroke(layout, blocks[c], spot, list(blocks.values()), inside, RUN_MARGIN,
+                                    phi_max=search["phi_max"], margin_in=search["margin_in"])
+                if first is None or stroke_key(first) in banned:
+                    continue
+                staged = dict(blocks)
+                staged[c] = BlockState(c, first.target, first.yaw)
+                rest = search_plan(layout, staged, candidates, n_picks, slots, free, inside, RUN_MARGIN,
+                                   banned=banned, preferred=[(c, i)], budget=STAGING_BUDGET, **search)
+                if rest is not None:
+                    return [first] + rest
+    return None
