@@ -925,6 +925,11 @@ class CoTDiffusionConfig(ConfigBase):
 
     #: The fields that must agree, and where they live (`SHARED_FIELDS`).
     AGREEMENT: ClassVar[dict[str, tuple[str, ...]]] = SHARED_FIELDS
+    #: A baseline's config subclass fixes some fields ({dotted path: value}): `from_preset` sets
+    #: them, `validate` refuses other values, naming `METHOD` and why (`FIXED_WHY`).
+    FIXED: ClassVar[dict[str, Any]] = {}
+    METHOD: ClassVar[str] = "CoTDiffusion"
+    FIXED_WHY: ClassVar[str] = ""
 
     def validate(self):
         if self.preset is not None:
@@ -953,6 +958,11 @@ class CoTDiffusionConfig(ConfigBase):
                 problems.append("inference.done_from='grounding' needs grounding.enabled=true")
         if problems:
             raise ValueError("CoTDiffusionConfig: the parts disagree: " + "; ".join(problems))
+        wrong = [f"{path}={self.get(path)!r}" for path, value in self.FIXED.items() if self.get(path) != value]
+        if wrong:
+            fixed = ", ".join(f"{p}={v!r}" for p, v in self.FIXED.items())
+            why = f" {self.FIXED_WHY}; it" if self.FIXED_WHY else ""
+            raise ValueError(f"{type(self).__name__}: {self.METHOD}{why} fixes {fixed} (got {', '.join(wrong)})")
 
     def get(self, path: str):
         """The value at a dotted path ("planner.optim.lr")."""
@@ -975,7 +985,7 @@ class CoTDiffusionConfig(ConfigBase):
         and/or dotted keys (`**{"planner.optim.lr": 3e-4}`, values as Python values or, as
         `parse_overrides` gives them, already typed)."""
         data: dict[str, Any] = {"preset": preset, **_preset(preset)}
-        return cls.from_dict(merge_dicts(data, nest_overrides(overrides)))
+        return cls.from_dict(merge_dicts(data, nest_overrides({**cls.FIXED, **overrides})))
 
     def with_overrides(self, **overrides) -> "CoTDiffusionConfig":
         """A copy with overrides as `from_preset` takes them (validated again)."""

@@ -23,7 +23,7 @@ progress head) are unused; `grounding.enabled` and `planner.grounding_maps` are 
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+from typing import Any, ClassVar, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -45,16 +45,9 @@ SUSIE_FIXED = {"grounding.enabled": False, "planner.grounding_maps": False, "inf
 class SuSIEConfig(CoTDiffusionConfig):
     """A `CoTDiffusionConfig` with SuSIE's fixed settings (`SUSIE_FIXED`); see the module docstring."""
 
-    @classmethod
-    def from_preset(cls, preset: str, **overrides) -> "SuSIEConfig":
-        return super().from_preset(preset, **{**SUSIE_FIXED, **overrides})
-
-    def validate(self):
-        super().validate()
-        wrong = [f"{path}={self.get(path)!r}" for path, value in SUSIE_FIXED.items() if self.get(path) != value]
-        if wrong:
-            raise ValueError(f"SuSIEConfig: SuSIE has no grounding module or progress head; set "
-                             f"{', '.join(f'{p}={v!r}' for p, v in SUSIE_FIXED.items())} (got {', '.join(wrong)})")
+    FIXED: ClassVar[dict[str, Any]] = SUSIE_FIXED
+    METHOD: ClassVar[str] = "SuSIE"
+    FIXED_WHY: ClassVar[str] = "has no grounding module or progress head"
 
 
 def text_only(prompt: Prompt) -> dict[str, Any]:

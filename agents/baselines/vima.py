@@ -113,13 +113,6 @@ class VIMAConfig(CoTDiffusionConfig):
         data = {"preset": preset, **parts, "vima": {**VIMA_PRESETS[preset], "embed_dim": embed}}
         return cls.from_dict(merge_dicts(data, nest_overrides({**cls.FIXED, **overrides})))
 
-    def validate(self):
-        super().validate()
-        wrong = [f"{path}={self.get(path)!r}" for path, value in self.FIXED.items() if self.get(path) != value]
-        if wrong:
-            raise ValueError(f"{type(self).__name__}: {self.METHOD} fixes "
-                             f"{', '.join(f'{p}={v!r}' for p, v in self.FIXED.items())} (got {', '.join(wrong)})")
-
 
 class PatchTokens(nn.Module):
     """An observation's image patches as tokens (Gato, and Flamingo before its resampler): each
