@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from agents.baselines import flamingo, gato, susie, vima
+from agents.baselines import flamingo, gato, susie, susie_subprompts, vima
 from agents.config import CoTDiffusionConfig, ConfigBase
 from agents.policy import STAGES, CoTDiffusionPolicy
 from agents.registry import Registry
@@ -49,6 +49,9 @@ METHODS.register("cotd")(Method("CoTDiffusion: alignment, visual planner, low-le
                                 CoTDiffusionConfig, STAGES))
 METHODS.register("susie")(Method("SuSIE: subgoal images from the current image and the prompt's text, same low-level head",
                                  susie.SuSIEPolicy, susie.SuSIEConfig, susie.STAGES))
+METHODS.register("susie-subprompts")(Method("SuSIE + sub-prompts: SuSIE given the task's step-wise instruction (privileged)",
+                                            susie_subprompts.SuSIESubpromptsPolicy,
+                                            susie_subprompts.SuSIESubpromptsConfig, susie.STAGES))
 METHODS.register("vima")(Method("VIMA: end-to-end, prompt cross-attention over the trajectory's object tokens",
                                 vima.VIMAPolicy, vima.VIMAConfig, vima.STAGES, acting_stage="policy"))
 METHODS.register("gato")(Method("Gato: end-to-end, one causal sequence of prompt tokens and image patches",

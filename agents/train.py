@@ -263,14 +263,15 @@ def requested_config(args, overrides: dict[str, Any], dataset: KeyframeDataset,
 
 def prompt_texts(dataset: KeyframeDataset) -> list[str]:
     """The distinct prompt texts of the dataset's episodes (each template with its words filled
-    in, image placeholders kept as {name}), in index order: the prompt tokenizer's training text."""
+    in, image placeholders kept as {name}), in index order, then their sub-prompts: the prompt
+    tokenizer's training text."""
     first_frames = dataset.with_fields(frames=("x0",), segmentation=False, prompt=True)
     texts, start = {}, 0
     for _, _, k in dataset.episodes():
         texts.setdefault(first_frames[start]["prompt_text"], None)
         start += k
     first_frames.close()
-    return list(texts)
+    return list(texts) + dataset.subprompts()[0]
 
 
 def with_run_tokenizer(accelerator: Accelerator, cfg: CoTDiffusionConfig, run: Path, dataset: KeyframeDataset,
@@ -290,7 +291,7 @@ def with_run_tokenizer(accelerator: Accelerator, cfg: CoTDiffusionConfig, run: P
             texts = prompt_texts(dataset)
             tokenizer = build_prompt_tokenizer(corpus_lines(texts, pe.vocab_file), pe.max_vocab_size)
             tokenizer.save_pretrained(path)
-            print(f"agents.train: prompt tokenizer of {len(tokenizer)} tokens from {len(texts)} distinct prompts "
+            print(f"agents.train: prompt tokenizer of {len(tokenizer)} tokens from {len(texts)} distinct prompt and sub-prompt texts "
                   f"of {dataset.num_episodes} episodes: {path}", file=sys.stderr)
     accelerator.wait_for_everyone()
     return cfg.with_overrides(**{"prompt_encoder.tokenizer_path": str(path.resolve())})

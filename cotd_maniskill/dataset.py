@@ -17,6 +17,8 @@ that led from x_{i-1} to x_i. Keys (V views, in `views` order; H = W = the files
     step, horizon                   int64   ()           i and K
     control_steps                   int64   ()           control steps the primitive took
     attempts                        int64   ()           primitives tried for this step (refused ones too)
+    subprompt        str | None  the task's step-wise instruction for step i ("put the red heart
+                     into the green bowl"); None in files made before demos stored them
     prompt_text      str    the template, words filled, image placeholders kept as "{name}"
     prompt_segments  list of ("text", str) and ("image", name), in reading order
     prompt_assets    {name: {rgb (V,3,H,W) uint8, segmentation (V,H,W) int64, kind, objects,
@@ -199,6 +201,20 @@ class KeyframeDataset(Dataset):
             out.setdefault(info.task, {}).setdefault(info.level, set()).add(int(self._ep_seed[e]))
         return {t: {lv: sorted(s) for lv, s in levels.items()} for t, levels in out.items()}
 
+    def subprompts(self) -> tuple[list[str], list[str]]:
+        """(the distinct sub-prompt texts of the episodes, in index order; the files holding an
+        episode that stores none, made before demos stored them)."""
+        texts, missing = {}, []
+        for fi, info in enumerate(self.files):
+            with h5py.File(info.path, "r") as h5:
+                for e in np.flatnonzero(self._ep_file == fi):
+                    attrs = h5[f"traj_{int(self._ep_id[e])}"].attrs
+                    if "subprompts" not in attrs:
+                        missing.append(info.path)
+                        break
+                    texts.update(dict.fromkeys(json.loads(attrs["subprompts"])))
+        return list(texts), missing
+
     # ------------------------------------------------------------------ construction
     def _index_file(self, path: Path, check: bool):
         """(FileInfo, [(episode_id, K, seed)]) after checking the file; raises DemoFileError."""
@@ -257,6 +273,11 @@ class KeyframeDataset(Dataset):
                     for m in ("rgb", "segmentation"):
                         if f"prompt/assets/{name}/{v}/{m}" not in g:
                             raise DemoFileError(path, f"missing prompt/assets/{name}/{v}/{m}", traj)
+            if "subprompts" in g.attrs:
+                subprompts = json.loads(g.attrs["subprompts"])
+                if not (isinstance(subprompts, list) and len(subprompts) == k
+                        and all(isinstance(t, str) and t for t in subprompts)):
+                    raise DemoFileError(path, f"subprompts must be {k} non-empty strings, got {subprompts!r}", traj)
             kf = read_array(path, g["primitives/keyframe"], ())
             executed = read_array(path, g["primitives/executed"], ())
             got = sorted(int(x) for x, e in zip(kf, executed) if e)
@@ -427,7 +448,9 @@ class KeyframeDataset(Dataset):
         ee = meta.get("end_effector", "gripper")
         if ee not in END_EFFECTORS:
             raise DemoFileError(path, f"unknown end_effector {ee!r}", traj)
+        subprompts = json.loads(g.attrs["subprompts"]) if "subprompts" in g.attrs else None
         ep = {"meta": meta, "objects": objects, "pose": pose.astype(np.float32), "by_step": by_step,
+              "subprompts": subprompts,
               "attempts": attempts,
               "control_steps": steps,
               "end_effector": END_EFFECTORS[ee],
@@ -495,6 +518,7 @@ class KeyframeDataset(Dataset):
             "horizon": torch.tensor(k, dtype=torch.int64),
             "control_steps": torch.tensor(int(ep["control_steps"][row]), dtype=torch.int64),
             "attempts": torch.tensor(ep["attempts"].get(step, 1), dtype=torch.int64),
+            "subprompt": ep["subprompts"][step - 1] if ep["subprompts"] is not None else None,
             "objects": {k: dict(v) for k, v in ep["objects"].items()},
             "task": ep["meta"].get("task", info.task),
             "level": ep["meta"].get("level", info.level),

@@ -23,7 +23,9 @@ HDF5, per episode `traj_<episode_id>` (T control steps; K keyframes after the in
     attrs: meta (JSON: task, level, size, seed, horizon, num_keyframes, robot, end_effector
            ("gripper" | "spatula"), episode = the task's Episode.meta()), prompt (JSON: template, text,
            words, assets' kinds/objects/poses/segmentation ids), objects (JSON: segmentation id ->
-           {name, shape, texture, category, role})
+           {name, shape, texture, category, role}), subprompts (JSON list of K strings: the task's
+           `subprompt()` before each keyframe's primitive, "put the red heart into the green
+           bowl"; absent in files made before it was stored)
 
 JSON: `env_info` {env_id, env_kwargs, max_episode_steps}, `source_type`, `source_desc`,
 `episodes` [{episode_id, episode_seed, reset_kwargs, control_mode, elapsed_steps, success, fail,

@@ -198,6 +198,7 @@ def write_episode(h5: h5py.File, episode_id: int, env, rollout, setting: Setting
             "robot": base.robot_uids, "end_effector": "gripper" if base.robot_uids == "panda" else "spatula",
             "num_keyframes": rollout.num_keyframes, "episode": episode.meta()}
     g.attrs["meta"] = json.dumps(meta)
+    g.attrs["subprompts"] = json.dumps(rollout.subprompts)
     g.attrs["prompt"] = json.dumps(prompt_meta)
     g.attrs["objects"] = json.dumps(objects)
     return {"episode_id": episode_id, "episode_seed": rollout.seed, "reset_kwargs": {"seed": rollout.seed},

@@ -206,10 +206,16 @@ class CoTDiffusionAgent(Agent):
     def reset(self, env, seed: int) -> None:
         super().reset(env, seed)
         base = env.unwrapped
-        self.policy.reset(prompt_sample(base, self.views), observe(base, self.views), seed=seed)
+        self.policy.reset(prompt_sample(base, self.views), self._observe(base), seed=seed)
+
+    def _observe(self, base) -> dict:
+        obs = observe(base, self.views)
+        if getattr(self.policy, "reads_subprompts", False):  # privileged: SuSIE + sub-prompts
+            obs["subprompt"] = base.subprompt()
+        return obs
 
     def act(self, env) -> dict | None:
-        action = self.policy.act(observe(env.unwrapped, self.views))
+        action = self.policy.act(self._observe(env.unwrapped))
         self.last_info = dict(self.policy.last_info)
         if action is None:
             return None

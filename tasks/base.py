@@ -12,6 +12,8 @@ A task subclasses `LongHorizonTask` and implements:
 - `evaluate()`: `success`, `fail` and task-specific flags; it may advance `self.task_state`
   (called after every control step);
 - `oracle_action()`: the next primitive action from privileged state, or None when done;
+- `subprompt()`: the text of the step the task asks for next, from privileged state (SuSIE +
+  sub-prompts' step-wise instruction; demonstrations store one per keyframe);
 - class attributes `TASK_ID`, `ROBOT`, `SIZE_NAME`, `SIZE_RANGE`, `PROMPT_TEMPLATE`.
 """
 
@@ -223,6 +225,29 @@ class LongHorizonTask(TabletopEnv):
     # ------------------------------------------------------------------ oracle
     def oracle_action(self) -> dict | None:
         raise NotImplementedError  # abstract: every task implements it
+
+    # ------------------------------------------------------------------ sub-prompts
+    def subprompt(self) -> str | None:
+        """A short text of the step the task asks for next from the current state ("put the red
+        heart into the green bowl"), None when nothing is left to do. Privileged (it reads the
+        task's state): the step-wise sub-prompts SuSIE + sub-prompts is given, stored by the demos
+        for every keyframe (the text before that keyframe's primitive)."""
+        raise NotImplementedError  # abstract: every task implements it
+
+    def describe(self, name: str) -> str:
+        """An object in words: "the red heart" (texture, then shape, underscores as spaces)."""
+        info = self.object_info[name]
+        return f"the {info.texture} {info.shape}".replace("_", " ")
+
+    def place_words(self, xy) -> str:
+        """Where a table point lies in the workspace, in words of a 3 x 3 grid seen from the robot:
+        "far left", "middle centre", "near right" (x away from the robot, +y to its left)."""
+        ws = self.workspace
+        u = (float(xy[0]) - ws.x_min) / (ws.x_max - ws.x_min)
+        v = (float(xy[1]) - ws.y_min) / (ws.y_max - ws.y_min)
+        row = ("near", "middle", "far")[min(max(int(u * 3), 0), 2)]
+        col = ("right", "centre", "left")[min(max(int(v * 3), 0), 2)]
+        return f"{row} {col}"
 
     def _get_obs_extra(self, info: dict):
         return {}

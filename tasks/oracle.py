@@ -32,6 +32,7 @@ class OracleRollout:
     primitive_infos: list[dict] = field(default_factory=list)
     keyframe_steps: list[int] = field(default_factory=list)  # control step after each executed primitive
     keyframes: list[dict] = field(default_factory=list)  # rendered views: initial scene, then one per keyframe
+    subprompts: list[str] = field(default_factory=list)  # the task's sub-prompt before each keyframe's primitive
     prompt: object = None  # the episode's MultimodalPrompt, rendered right after reset (with `render`)
     failure: str | None = None
     seconds: float = 0.0
@@ -61,6 +62,7 @@ def run_oracle(env: PrimitiveActionWrapper, seed: int, render: bool = False,
         if action is None:
             rollout.failure = None if bool(info["success"][0]) else "oracle stopped before success"
             break
+        subprompt = base.subprompt()
         _, _, terminated, truncated, info = env.step(action)
         prim = info["primitive"]
         control_steps += prim["control_steps"]
@@ -68,6 +70,7 @@ def run_oracle(env: PrimitiveActionWrapper, seed: int, render: bool = False,
         rollout.primitive_infos.append(prim)
         if prim["executed"]:
             rollout.keyframe_steps.append(control_steps)
+            rollout.subprompts.append(subprompt or "")
             if render:
                 rollout.keyframes.append(base.render_views(views))
         if bool(info["success"][0]):

@@ -17,11 +17,11 @@ from eval.policies import POLICY_KINDS, PolicyError, PolicySpec, load_run_policy
 
 
 def test_the_registered_methods_are_trains_choices():
-    assert METHODS.names() == ("cotd", "susie", "vima", "gato", "flamingo")
+    assert METHODS.names() == ("cotd", "susie", "susie-subprompts", "vima", "gato", "flamingo")
     cotd = get_method("cotd")
     assert cotd.policy_class is CoTDiffusionPolicy and cotd.stages == STAGES
-    with pytest.raises(ValueError, match=r"unknown method 'rt1'; registered: \['cotd', 'susie', 'vima', 'gato', "
-                                         r"'flamingo'\]"):
+    with pytest.raises(ValueError, match=r"unknown method 'rt1'; registered: \['cotd', 'susie', 'susie-subprompts', 'vima', "
+                                         r"'gato', 'flamingo'\]"):
         get_method("rt1")
     with pytest.raises(SystemExit):
         train.parse_args(["--method", "rt1"])

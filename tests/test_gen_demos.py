@@ -75,6 +75,8 @@ def test_files_summary_and_layout(sweep_dir):
             assert np.any(rgb[0] != rgb[-1])
         executed = g["primitives/executed"][:]
         assert np.array_equal(g["primitives/keyframe"][:][executed], np.arange(1, len(k)))
+        subprompts = json.loads(g.attrs["subprompts"])  # the task's step-wise instruction per keyframe
+        assert len(subprompts) == len(k) - 1 and all(t.startswith("sweep the ") for t in subprompts)
         prompt = json.loads(g.attrs["prompt"])
         assert prompt["template"].startswith("Sweep") and set(prompt["assets"]) == set(g["prompt/assets"])
 

@@ -125,6 +125,12 @@ def test_oracle_solves_and_is_deterministic(task_env):
     env.reset(seed=seed + 1)  # another episode in between
     again = run_oracle(env, seed)
     assert again.actions == rollout.actions and again.keyframe_steps == rollout.keyframe_steps
+    # a sub-prompt per keyframe, naming an object of the scene; none once the task is done
+    base = env.unwrapped
+    names = [base.describe(n) for n in base.object_info]
+    assert len(rollout.subprompts) == rollout.num_keyframes and again.subprompts == rollout.subprompts
+    assert all(any(n in text for n in names) for text in rollout.subprompts), rollout.subprompts
+    assert base.subprompt() is None
 
 
 def test_state_round_trip_after_one_primitive(task_env):
@@ -184,6 +190,7 @@ def test_every_level_resets_and_the_oracle_solves_l3(level_env):
         seed = min(horizons, key=lambda s: (horizons[s] < 2, horizons[s]))
         rollout = run_oracle(env, seed)
         assert solved(rollout), f"{task_id} {level} seed {seed}: {rollout.failure}"
+        assert len(rollout.subprompts) == rollout.num_keyframes and all(rollout.subprompts)
 
 
 @pytest.mark.parametrize("task_id", TASK_IDS)

@@ -414,6 +414,20 @@ class PickInOrderThenRestoreEnv(LongHorizonTask):
         """The next primitive from privileged state (`PickInOrderOracle`); None when done."""
         return self.oracle.next_action()
 
+    def subprompt(self) -> str | None:
+        """"put the red heart into the green bowl" for the next target container; for the last
+        step "put the red heart back into the blue bowl" (+ " and rotate it N degrees" at L3)."""
+        info = self._evaluate()
+        if bool(info["success"][0]) or bool(info["fail"][0]):
+            return None
+        ex = self.episode.extra
+        nxt = int(self.task_state["next_target"][0])
+        obj = self.describe(self.dragged_name)
+        if nxt < self.num_targets:
+            return f"put {obj} into {self.describe(ex['targets'][nxt])}"
+        text = f"put {obj} back into {self.describe(ex['origin'])}"
+        return text + f" and rotate it {ex['angle_deg']} degrees" if "angle_deg" in ex else text
+
 
 def sample_start(rng, shape: str, container: str, cpose) -> tuple[float, float, float]:
     """The object's start in its origin container: as the oracle would place it there (see

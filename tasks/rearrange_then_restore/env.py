@@ -520,6 +520,26 @@ class RearrangeThenRestoreEnv(LongHorizonTask):
         """The next primitive from privileged state (`RearrangeOracle`); None when done."""
         return self.oracle.next_action()
 
+    def subprompt(self) -> str | None:
+        """The first pending move in words: "move the blue block out of the way to the far left",
+        "put the red heart at the near right" (a goal), "put the red heart back at the middle
+        centre" (its start), "rotate the red heart 90 degrees", "stack the red heart on the blue
+        block"."""
+        moves = self.pending_moves()
+        if not moves:
+            return None
+        (kind, _), name, dest, _, support = moves[0]
+        obj, where = self.describe(name), self.place_words(dest)
+        if kind == "spot":
+            return f"move {obj} out of the way to the {where}"
+        if kind == "goal":
+            return f"put {obj} at the {where}"
+        if kind == "start":
+            return f"put {obj} back at the {where}"
+        if kind == "rotate":
+            return f"rotate {obj} {self._demand['angle_deg']} degrees"
+        return f"stack {obj} on {self.describe(support)}"
+
     def pending_moves(self) -> list[tuple]:
         """The moves left in the current stage, in the order of the subgoals (see the class
         docstring): (key, object, destination origin xy, destination yaw, support object or

@@ -425,6 +425,25 @@ class SweepWithoutExceeding(LongHorizonTask):
     def oracle_action(self) -> dict | None:
         return self.oracle.next_action()
 
+    def subprompt(self) -> str | None:
+        """The oracle's next stroke in words: "sweep the orange small block at the far left into
+        the olive three sided rectangle without exceeding the brown constraint line"; at L3 a
+        block already in the zone is "pushed against" the line."""
+        info = self.evaluate()
+        if bool(info["success"][0]) or bool(info["fail"][0]):
+            return None
+        blocks = self.oracle.blocks()
+        plan = self.oracle.plan(blocks)
+        if not plan:
+            return None
+        name = plan[0].block
+        obj, line = self.describe(name), self.describe(self.objects_with_role("constraint")[0])
+        in_zone = self.zone_flags(self.block_states())["in_zone"][self.block_names.index(name)]
+        if in_zone:
+            return f"push {obj} against {line}"
+        bounds = self.describe(self.objects_with_role("region")[0])
+        return f"sweep {obj} at the {self.place_words(blocks[name].xy)} into {bounds} without exceeding {line}"
+
 
 def _hull_overlaps_box(corners: np.ndarray, yaw: np.ndarray, lo: np.ndarray, hi: np.ndarray, box_lo, box_hi
                        ) -> np.ndarray:

@@ -483,25 +483,35 @@ class SweepOracle:
         self.banned: set = set()
         self.last = None  # (stroke key, block positions before it) of the last action
 
+    def blocks(self) -> dict[str, BlockState]:
+        """Every block's state now."""
+        g = self.env.block_states()
+        return {n: BlockState(n, g["xy"][i].copy(), float(g["yaw"][i])) for i, n in enumerate(self.env.block_names)}
+
+    def plan(self, blocks: dict[str, BlockState], banned: frozenset = frozenset()) -> list[Stroke] | None:
+        """`plan_next` from the scene `blocks` (no side effects: `SweepWithoutExceeding.subprompt`
+        reads it too)."""
+        env = self.env
+        f = env.zone_flags(env.block_states())
+        names = env.block_names
+        return plan_next(env.layout, blocks, {n for i, n in enumerate(names) if f["in_zone"][i]},
+                         {n for i, n in enumerate(names) if f["lined_up"][i]}, env.target_names,
+                         env.num_to_sweep, env.level == "L3", banned,
+                         [(s["block"], s["slot"]) for s in env.episode.extra["plan"]])
+
     def next_action(self) -> dict | None:
         env = self.env
         info = env.evaluate()
         if bool(info["success"][0]) or bool(info["fail"][0]):
             return None
-        g = env.block_states()
-        f = env.zone_flags(g)
-        names = env.block_names
-        blocks = {n: BlockState(n, g["xy"][i].copy(), float(g["yaw"][i])) for i, n in enumerate(names)}
+        blocks = self.blocks()
         # a stroke that left every block where it was (the primitive failed) is not tried again
         if self.last is not None:
             key, before = self.last
             moved = max(np.linalg.norm(blocks[n].xy - xy) for n, xy in before.items())
             if moved < 0.002:
                 self.banned.add(key)
-        plan = plan_next(env.layout, blocks, {n for i, n in enumerate(names) if f["in_zone"][i]},
-                         {n for i, n in enumerate(names) if f["lined_up"][i]}, env.target_names,
-                         env.num_to_sweep, env.level == "L3", frozenset(self.banned),
-                         [(s["block"], s["slot"]) for s in env.episode.extra["plan"]])
+        plan = self.plan(blocks, frozenset(self.banned))
         if not plan:
             self.last = None
             return None
