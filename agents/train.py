@@ -17,7 +17,10 @@ Stages: `align` (encoder + semantic alignment module with its mask decoder and p
 step), `low-level` (the low-level head; the action normaliser is fitted on the training data's
 actions first); `all` runs the three in that order. `--steps N` is each stage's number of
 optimiser steps (its `<part>.optim.total_steps`); `--batch-size B` the per-process batch of
-every stage run (default: each stage's `optim.batch_size` from the preset).
+every stage run (default: each stage's `optim.batch_size` from the preset). `--low-level-from
+RUN` takes RUN's trained low-level head (weights, action normaliser, its config part) instead of
+training one, so that methods compared on one head differ only above it; RUN's training seeds
+join this run's `data.json`, and its path is kept there as `low_level_from`.
 
 The run directory:
 
@@ -83,7 +86,7 @@ from agents.methods import METHODS, get_method
 from agents.planner import make_lr_scheduler, make_optimizer
 from agents.methods import ALL_STAGES, STAGE_PART
 from agents.policy import STAGES, TOKENIZER_DIR, WEIGHTS_NAME, CoTDiffusionPolicy
-from agents.runs import DATA_MANIFEST, POLICY_DIR, RUNS_DIR, TRAINED_STEPS, new_run_dir, run_method
+from agents.runs import DATA_MANIFEST, POLICY_DIR, RUNS_DIR, TRAINED_STEPS, new_run_dir, run_method, trained_steps
 from agents.tokenizer import build_prompt_tokenizer, corpus_lines
 from cotd_maniskill.dataset import KeyframeDataset, collate
 from cotd_maniskill.demo_format import DemoFileError
@@ -383,6 +386,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help=f"what to train (default {DEFAULT_METHOD}): " +
                         "; ".join(f"{name} = {METHODS.get(name).summary}" for name in METHODS))
     p.add_argument("--low-level", default="gcbc", choices=head_names(), help="low-level head (agents.heads)")
+    p.add_argument("--low-level-from", type=Path, default=None, metavar="RUN",
+                   help="take RUN's trained low-level head (its weights, normaliser and config part) "
+                        "instead of training one: methods compared on one head differ only above it")
     p.add_argument("--stage", default="all",
                    choices=(*dict.fromkeys(s for name in METHODS for s in METHODS.get(name).stages), "all"),
                    help="the stage to train, or all of the method's in order (default all)")
@@ -464,6 +470,11 @@ def main(argv=None) -> dict[str, Any]:
             else ""
         raise TrainError(f"--data {' '.join(map(str, args.data))}: {err}{hint}") from None
     cfg = requested_config(args, overrides, dataset, stages)
+    head_from = None
+    if args.low_level_from is not None:
+        head_from = trained_head(args.low_level_from, method, args.stage, cfg)
+        cfg = cfg.with_overrides(low_level=head_from["policy"].cfg.low_level.to_dict())
+        stages = [s for s in stages if s != "low-level"]
 
     # ---- resume: the checkpoint's stage progress, and its config checked against the request
     ckpt = run / CHECKPOINT_DIR
@@ -511,11 +522,14 @@ def main(argv=None) -> dict[str, Any]:
     if state is not None:
         load_trained_weights(policy, ckpt / WEIGHTS_NAME, untrained_stages(state, method.stages))
         policy.load_scheduler_configs(ckpt)  # the run samples as its checkpoint does
+    if head_from is not None and "low-level" not in done:  # (a resumed run has it in its checkpoint)
+        policy.low_level.load_state_dict(head_from["policy"].low_level.state_dict())
+        done["low-level"] = head_from["steps"]
     policy.to(accelerator.device)
     if accelerator.is_main_process:
         run.mkdir(parents=True, exist_ok=True)
         cfg.save(run / "config.json")
-        write_data_manifest(run, args.data, dataset, args.method)
+        write_data_manifest(run, args.data, dataset, args.method, head_from)
     log = MetricsLog(run, accelerator.is_main_process, progress if state is not None else None)
     summary: dict[str, Any] = {"run": str(run)}
     try:
@@ -534,21 +548,47 @@ def main(argv=None) -> dict[str, Any]:
     return summary
 
 
-def write_data_manifest(run: Path, paths, dataset: KeyframeDataset, method: str):
+def trained_head(source: Path, method, stage: str, cfg: CoTDiffusionConfig) -> dict[str, Any]:
+    """--low-level-from: {policy, steps, manifest} of the run `source`, whose trained low-level
+    head this run takes (checked: this method has a head, the head was trained, on images like
+    this run's)."""
+    if "low-level" not in method.stages:
+        raise TrainError(f"--low-level-from: the method's stages {list(method.stages)} have no low-level head")
+    if stage == "low-level":
+        raise TrainError("--low-level-from takes the head instead of training it: not with --stage low-level")
+    steps = trained_steps(source / POLICY_DIR)
+    if not (source / POLICY_DIR / "config.json").exists() or not steps or not steps.get("low-level"):
+        raise TrainError(f"--low-level-from {source}: no trained low-level head there "
+                         f"({source / POLICY_DIR / TRAINED_STEPS} lists {steps})")
+    policy = get_method(run_method(source)).load(source / POLICY_DIR)
+    theirs, ours = policy.cfg.data, cfg.data
+    if (theirs.image_size, tuple(theirs.views)) != (ours.image_size, tuple(ours.views)):
+        raise TrainError(f"--low-level-from {source}: its head reads {theirs.image_size} px {list(theirs.views)}, "
+                         f"this run's data is {ours.image_size} px {list(ours.views)}")
+    return {"policy": policy, "steps": int(steps["low-level"]), "run": source,
+            "manifest": json.loads((source / DATA_MANIFEST).read_text())}
+
+
+def write_data_manifest(run: Path, paths, dataset: KeyframeDataset, method: str,
+                        head_from: dict[str, Any] | None = None):
     """RUN/data.json: the method and the training data (paths, episodes, samples, {task: {level:
     seeds}}), so that an evaluation can load the run through its method and refuse the seeds
     the model was trained on. A resumed run on other data adds to it: every seed ever trained on
-    stays listed."""
+    stays listed, and so are those of the run a head was taken from (`low_level_from`)."""
     path = run / DATA_MANIFEST
     seeds = dataset.seeds()
     old = json.loads(path.read_text()) if path.exists() else {}
-    for task, levels in old.get("seeds", {}).items():
-        for level, got in levels.items():
-            merged = set(seeds.setdefault(task, {}).get(level, [])) | set(got)
-            seeds[task][level] = sorted(merged)
+    merged_from = [old] + ([head_from["manifest"]] if head_from is not None else [])
+    for other in merged_from:
+        for task, levels in other.get("seeds", {}).items():
+            for level, got in levels.items():
+                seeds.setdefault(task, {})[level] = sorted(set(seeds[task].get(level, [])) | set(got))
     manifest = {"method": method,
                 "paths": sorted(set(old.get("paths", [])) | {str(Path(p).resolve()) for p in paths}),
                 "episodes": dataset.num_episodes, "samples": len(dataset), "seeds": seeds}
+    head_run = str(Path(head_from["run"]).resolve()) if head_from is not None else old.get("low_level_from")
+    if head_run is not None:
+        manifest["low_level_from"] = head_run
     path.write_text(json.dumps(manifest, indent=1) + "\n")
 
 

@@ -148,3 +148,32 @@ def test_trains_as_a_method_and_evaluates_as_its_own_row(sweep_demos, tmp_path):
     policies = cc.policy_specs([str(run), str(other), str(second)], ["cotd"])
     assert sorted((p.spec.label, p.group) for p in policies) == [
         ("cotd:cotd-run", "cotd:cotd-run"), ("susie:susie-run", "susie (2 runs)"), ("susie:susie-run2", "susie (2 runs)")]
+
+
+def test_takes_another_runs_low_level_head(sweep_demos, tmp_path):
+    head_run = tmp_path / "head"
+    train.main(["--data", str(sweep_demos), "--out", str(head_run), "--preset", "cpu-tiny", "--stage", "low-level",
+                "--steps", "2", "--no-progress"])
+    run = tmp_path / "susie"
+    args = ["--method", "susie", "--data", str(sweep_demos), "--out", str(run), "--preset", "cpu-tiny", "--steps", "2",
+            "--low-level-from", str(head_run), "--no-progress", "--resume"]
+    summary = train.main(args)
+    assert "planner" in summary and "low-level" not in summary  # taken, not trained
+    ours, theirs = (METHODS.get(m).load(r / POLICY_DIR) for m, r in (("susie", run), ("cotd", head_run)))
+    assert ours.cfg.low_level == theirs.cfg.low_level
+    assert all(torch.equal(v, theirs.low_level.state_dict()[k]) for k, v in ours.low_level.state_dict().items())
+    assert json.loads((run / POLICY_DIR / "trained_steps.json").read_text()) == {"low-level": 2, "planner": 2}
+    manifest = json.loads((run / "data.json").read_text())
+    assert manifest["low_level_from"] == str(head_run.resolve())
+    # resumed further: the checkpoint's head is kept, still the source's
+    train.main([*args[:args.index("--steps") + 1], "3", *args[args.index("--steps") + 2:]])
+    again = METHODS.get("susie").load(run / POLICY_DIR)
+    assert all(torch.equal(v, theirs.low_level.state_dict()[k]) for k, v in again.low_level.state_dict().items())
+    with pytest.raises(train.TrainError, match="no trained low-level head there"):
+        train.main(["--method", "susie", "--data", str(sweep_demos), "--out", str(tmp_path / "x"), "--preset",
+                    "cpu-tiny", "--steps", "1", "--low-level-from", str(run / "nowhere"), "--no-progress"])
+    with pytest.raises(train.TrainError, match="not with --stage low-level"):
+        train.main([*args[:-1], "--stage", "low-level"])
+    with pytest.raises(train.TrainError, match=r"stages \['policy'\] have no low-level head"):
+        train.main(["--method", "vima", "--data", str(sweep_demos), "--out", str(tmp_path / "v"), "--preset",
+                    "cpu-tiny", "--low-level-from", str(head_run), "--no-progress"])
