@@ -79,14 +79,35 @@ def _rate(row: dict) -> str:
     return f"{s} [{cc.fmt_pct(row['wilson_low'], 0)}, {cc.fmt_pct(row['wilson_high'], 0)}]"
 
 
-def _table(rows: list[dict], policies: list[str], cell) -> list[str]:
+def _setting_name(task: str, level: str, size) -> str:
+    return f"{task.removesuffix('-v1')} {level}" + ("" if size is None else f" size {size}")
+
+
+def _table(rows: list[dict], policies: list[str], cell, mark_best: bool = False) -> list[str]:
+    """Rows = policies, columns = (task, level, size) settings, as the reference's main table.
+    `mark_best`: the highest success per column among the trained methods (kind "cotd": not the
+    upper bound or random) in bold, ties included."""
     settings = list(dict.fromkeys((r["task"], r["level"], r["size"]) for r in rows))
     at = {(r["policy"], r["task"], r["level"], r["size"]): r for r in rows}
-    head = ["task", "level", "size", *policies]
-    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * 3 + [":---:"] * len(policies)) + "|"]
-    for task, level, size in settings:
-        cells = [cell(at[(p, task, level, size)]) if (p, task, level, size) in at else "–" for p in policies]
-        lines.append("| " + " | ".join([task, level, "default" if size is None else str(size), *cells]) + " |")
+    best = {}
+    if mark_best:
+        for setting in settings:
+            rates = [at[(p, *setting)]["success"] for p in policies
+                     if (p, *setting) in at and at[(p, *setting)].get("kind") == "cotd"
+                     and at[(p, *setting)]["success"] is not None]
+            if len(rates) > 1:
+                best[setting] = max(rates)
+    head = ["policy", *(_setting_name(*s) for s in settings)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] + [":---:"] * len(settings)) + "|"]
+    for p in policies:
+        cells = []
+        for setting in settings:
+            row = at.get((p, *setting))
+            text = "–" if row is None else cell(row)
+            if row is not None and row.get("kind") == "cotd" and setting in best and row["success"] == best[setting]:
+                text = f"**{text}**"
+            cells.append(text)
+        lines.append("| " + " | ".join([p, *cells]) + " |")
     return lines
 
 
@@ -94,8 +115,9 @@ def markdown(rows: list[dict], run_rows: list[dict], episodes: int, first_seed: 
     policies = list(dict.fromkeys(r["policy"] for r in rows))
     out = [f"### Success rate (%), {episodes} evaluation episodes per setting (seeds {first_seed}.."
            f"{first_seed + episodes - 1})", ""]
-    out += _table(rows, policies, _cell)
-    out += ["", "Success = mean ± std [95% Wilson interval], in %. One run (and the baselines): the mean over the "
+    out += _table(rows, policies, _cell, mark_best=True)
+    out += ["", "Success = mean ± std [95% Wilson interval], in %; in bold the best trained method per column. "
+            "One run (and the baselines): the mean over the "
             "evaluation episodes ± the std of the per-episode successes (0/1, population std sqrt(p(1-p))), "
             "not a spread over training seeds. \"(K runs)\": the mean ± sample std (ddof 1) over K runs' "
             "success rates (training seeds), the Wilson interval on their pooled episodes."]

@@ -147,8 +147,11 @@ def test_benchmark_loop_check_policies(tmp_path, capsys):
     assert data["settings"]["seeds"] == [DEFAULT_EVAL_SEED, DEFAULT_EVAL_SEED + 2] and len(data["rows"]) == 4
     assert [p["label"] for p in data["policies"]] == ["oracle-subgoal+oracle", "random"]
     md = (out / "benchmark.md").read_text()
-    lines = [line for line in md.splitlines() if line.startswith("| PickInOrderThenRestore-v1 | L1 | 1 |")]
-    assert len(lines) == 2 and lines[0].count("|") == 6 and " ± " in lines[0] and "[" in lines[0]
+    header = "| policy | PickInOrderThenRestore L1 size 1 | SweepWithoutExceeding L1 size 1 |"
+    assert md.count(header) == 2  # success and throughput: rows = policies, columns = task x level
+    lines = [line for line in md.splitlines() if line.startswith("| random |")]
+    assert len(lines) == 2 and lines[0].count("|") == 4 and " ± " in lines[0] and "[" in lines[0]
+    assert "**" not in md  # no trained method: none marked best
     assert "std of the per-episode successes" in md
     assert md in printed and str(out / "benchmark.csv") in printed
     # a rerun resumes: nothing new is run, the same results come back
@@ -195,3 +198,18 @@ def test_benchmark_several_runs(runs, tmp_path):
     assert "(2 runs)" in md and "### Per run" in md
     assert {p["group"] for p in json.loads((out / "benchmark.json").read_text())["policies"]} == \
         {"cotd (2 runs)", "oracle-subgoal+seed0"}
+
+
+def test_main_table_rows_are_policies_and_the_best_method_is_bold():
+    def row(policy, kind, level, success):
+        return {"policy": policy, "kind": kind, "task": "SweepWithoutExceeding-v1", "level": level, "size": None,
+                "success": success, "episodes": 50, "errors": 0}
+
+    rows = [row("cotd", "cotd", "L1", 0.5), row("vima:v", "cotd", "L1", 0.3), row("oracle-subgoal+r", "oracle-subgoal",
+                                                                             "L1", 0.9),
+            row("cotd", "cotd", "L2", 0.2), row("vima:v", "cotd", "L2", 0.2)]
+    lines = benchmark._table(rows, ["cotd", "vima:v", "oracle-subgoal+r"], lambda r: f"{100 * r['success']:.0f}",
+                             mark_best=True)
+    assert lines[0] == "| policy | SweepWithoutExceeding L1 | SweepWithoutExceeding L2 |"
+    assert lines[2:] == ["| cotd | **50** | **20** |", "| vima:v | 30 | **20** |",  # ties: both
+                         "| oracle-subgoal+r | 90 | – |"]  # the upper bound is not a method: never marked
