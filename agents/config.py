@@ -61,6 +61,7 @@ from dataclasses import MISSING, dataclass, field, fields, replace
 from typing import Any, ClassVar, Union
 
 from agents.samplers import SAMPLERS
+from cotd_maniskill.asset_styles import LEGACY_PROMPT_ASSETS, PROMPT_ASSET_STYLES
 
 
 # ------------------------------------------------------------------------------ base class
@@ -696,9 +697,14 @@ class DataConfig(ConfigBase):
     image_size: int = 128
     residual_threshold: int = 8
     task_mix: str = "proportional"
+    #: How the training data's prompt object assets are framed: the closed loop renders prompts so
+    #: (`cotd_maniskill.asset_styles`; a config saved before the field is "scene-scale").
+    prompt_assets: str = LEGACY_PROMPT_ASSETS
 
     def validate(self):
         self._positive("image_size")
+        if self.prompt_assets not in PROMPT_ASSET_STYLES:
+            self._fail("prompt_assets", f"must be one of {list(PROMPT_ASSET_STYLES)}, got {self.prompt_assets!r}")
         if self.task_mix not in TASK_MIXES:
             self._fail("task_mix", f"must be one of {list(TASK_MIXES)}, got {self.task_mix!r}")
         if not self.views or len(set(self.views)) != len(self.views):
@@ -991,13 +997,17 @@ class CoTDiffusionConfig(ConfigBase):
         """A copy with overrides as `from_preset` takes them (validated again)."""
         return type(self).from_dict(merge_dicts(self.to_dict(), nest_overrides(overrides)))
 
-    def for_data(self, image_size: int, views, keep: typing.Iterable[str] = ()) -> "CoTDiffusionConfig":
+    def for_data(self, image_size: int, views, keep: typing.Iterable[str] = (),
+                 prompt_assets: str | None = None) -> "CoTDiffusionConfig":
         """A copy whose image sizes and view counts are those of the data (`image_size` px,
-        `views` in order). Dotted paths in `keep` (e.g. overrides the user set) are left as
-        they are, so that a disagreement is reported instead of being silently replaced."""
+        `views` in order), and its prompt asset style when given. Dotted paths in `keep` (e.g.
+        overrides the user set) are left as they are, so that a disagreement is reported instead
+        of being silently replaced."""
         keep = set(keep)
         views = tuple(views)
         changes = {"data.image_size": image_size, "data.views": list(views)}
+        if prompt_assets is not None:
+            changes["data.prompt_assets"] = prompt_assets
         changes.update({p: image_size for p in self.AGREEMENT["image_size"]})
         changes.update({p: len(views) for p in self.AGREEMENT["num_views"]})
         if "top" in views:

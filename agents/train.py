@@ -259,7 +259,8 @@ def requested_config(args, overrides: dict[str, Any], dataset: KeyframeDataset,
                          f"--low-level {args.low_level}")
     try:
         cfg = get_method(args.method).config_class.from_preset(args.preset, **{**derived, **overrides})
-        return cfg.for_data(dataset.files[0].obs_res, dataset.views, keep=overrides)
+        return cfg.for_data(dataset.files[0].obs_res, dataset.views, keep=overrides,
+                            prompt_assets=dataset.files[0].prompt_assets)
     except ValueError as err:
         raise TrainError(f"invalid config: {err}") from None
 

@@ -57,6 +57,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from cotd_maniskill.asset_styles import LEGACY_PROMPT_ASSETS
 from cotd_maniskill.demo_format import (PRIMITIVE_KEYS, DemoFileError, check_episode, demo_files,
                                         open_demo_file, read_array)
 from cotd_maniskill.residual import RESIDUAL_THRESHOLD, residual_mask
@@ -116,6 +117,7 @@ class FileInfo:
     size: int | None
     views: tuple[str, ...]
     obs_res: int
+    prompt_assets: str = LEGACY_PROMPT_ASSETS  # how its prompt object assets are framed
 
 
 # ---------------------------------------------------------------------------------- dataset
@@ -234,7 +236,13 @@ class KeyframeDataset(Dataset):
             if self.files and res != self.files[0].obs_res:
                 raise DemoFileError(path, f"images are {res} px, {self.files[0].path} has {self.files[0].obs_res} px: "
                                           f"one dataset needs one resolution")
-            info = FileInfo(str(path), str(cotd["task"]), str(cotd["level"]), cotd.get("size"), file_views, res)
+            style = str(cotd.get("prompt_assets", LEGACY_PROMPT_ASSETS))
+            if self.files and style != self.files[0].prompt_assets:
+                raise DemoFileError(path, f"frames its prompt's object assets {style!r}, {self.files[0].path} "
+                                          f"{self.files[0].prompt_assets!r}: one dataset needs one prompt_assets "
+                                          f"style (make the demos again with one --prompt-assets)")
+            info = FileInfo(str(path), str(cotd["task"]), str(cotd["level"]), cotd.get("size"), file_views, res,
+                            style)
             episodes = []
             for entry in meta.get("episodes", []):
                 traj = f"traj_{entry['episode_id']}"

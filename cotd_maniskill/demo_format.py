@@ -30,7 +30,9 @@ HDF5, per episode `traj_<episode_id>` (T control steps; K keyframes after the in
 JSON: `env_info` {env_id, env_kwargs, max_episode_steps}, `source_type`, `source_desc`,
 `episodes` [{episode_id, episode_seed, reset_kwargs, control_mode, elapsed_steps, success, fail,
 task, level, size, horizon, num_keyframes, prompt}], and `cotd` {format, version, task, level,
-size, views, obs_res, images, seeds (attempted), failed {seed: reason}}.
+size, views, obs_res, images, prompt_assets (how object assets are framed,
+`cotd_maniskill.asset_styles`; absent = "scene-scale", files made before the option), seeds
+(attempted), failed {seed: reason}}.
 """
 
 from __future__ import annotations

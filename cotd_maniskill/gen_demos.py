@@ -38,6 +38,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from cotd_maniskill.asset_styles import DEFAULT_PROMPT_ASSETS, LEGACY_PROMPT_ASSETS, PROMPT_ASSET_STYLES
 from cotd_maniskill.assets.partitions import check_level
 from cotd_maniskill.demo_format import (CHECKSUM, FORMAT_NAME, FORMAT_VERSION, PRIMITIVE_KEYS, load_json,
                                         write_state_tree, write_views)
@@ -141,20 +142,23 @@ class Setting:
     views: tuple[str, ...]
     obs_res: int
     images: bool
+    prompt_assets: str = DEFAULT_PROMPT_ASSETS
 
     def mismatch(self, other: dict) -> str | None:
         theirs = {"task": other.get("task"), "views": tuple(other.get("views", ())),
-                  "obs_res": other.get("obs_res"), "images": other.get("images")}
+                  "obs_res": other.get("obs_res"), "images": other.get("images"),
+                  "prompt_assets": other.get("prompt_assets", LEGACY_PROMPT_ASSETS)}
         for key, value in theirs.items():
             if getattr(self, key) != value:
                 return f"{key}={value!r} there, {getattr(self, key)!r} asked"
         return None
 
 
-def make_recording_env(task_id: str, level: str, size: int | None, obs_res: int):
+def make_recording_env(task_id: str, level: str, size: int | None, obs_res: int,
+                       prompt_assets: str = DEFAULT_PROMPT_ASSETS):
     """A task env in pd_joint_pos, state-only (obs_mode none), recorder under the primitives."""
     kwargs = dict(level=level, size=size, camera_size=obs_res, obs_mode="none", control_mode="pd_joint_pos",
-                  sim_backend="physx_cpu")
+                  sim_backend="physx_cpu", prompt_assets=prompt_assets)
     env = PrimitiveActionWrapper(StepRecorder(gym.make(task_id, **kwargs)))
     return env, kwargs
 
@@ -244,7 +248,7 @@ def _close_envs():
 
 
 def _env_for(chunk: Chunk):
-    key = (chunk.setting.task, chunk.level, chunk.size, chunk.setting.obs_res)
+    key = (chunk.setting.task, chunk.level, chunk.size, chunk.setting.obs_res, chunk.setting.prompt_assets)
     envs = _WORKER.setdefault("envs", {})
     if key not in envs:
         _close_envs()
@@ -289,7 +293,8 @@ def run_chunk(chunk: Chunk) -> dict:
         "episodes": episodes,
         "cotd": {"format": FORMAT_NAME, "version": FORMAT_VERSION, "task": chunk.setting.task, "level": chunk.level,
                  "size": chunk.size, "views": list(chunk.setting.views), "obs_res": chunk.setting.obs_res,
-                 "images": chunk.setting.images, "seeds": list(chunk.seeds), "failed": failed,
+                 "images": chunk.setting.images, "prompt_assets": chunk.setting.prompt_assets,
+                 "seeds": list(chunk.seeds), "failed": failed,
                  "seconds": time.perf_counter() - t0},
     }
     json_tmp.write_text(json.dumps(meta, indent=1))
@@ -378,6 +383,9 @@ def parse_args(argv=None):
     p.add_argument("--views", default=",".join(VIEWS), help="comma-separated cameras to store")
     p.add_argument("--no-images", action="store_true", help="store no images (states, actions, keyframe steps)")
     p.add_argument("--chunk-size", type=int, default=10, help="seeds per file (the unit of resumption)")
+    p.add_argument("--prompt-assets", default=DEFAULT_PROMPT_ASSETS, choices=PROMPT_ASSET_STYLES,
+                   help="how prompt object assets are framed (cotd_maniskill.asset_styles; default "
+                        f"{DEFAULT_PROMPT_ASSETS}; scene-scale: as demos made before the option)")
     args = p.parse_args(argv)
     args.defaults_chosen = []  # printed by main, in one line
     if args.num_episodes is None:
@@ -416,7 +424,7 @@ def main(argv=None) -> dict:
     chunks, dirs = [], {}
     for task_id in task_ids:
         out = root / task_id if (args.task == "all") else (root if args.out else root / task_id)
-        setting = Setting(task_id, views, args.obs_res, not args.no_images)
+        setting = Setting(task_id, views, args.obs_res, not args.no_images, args.prompt_assets)
         done = scan_directory(out, setting).get((level, args.size), set())
         todo = [s for s in seeds if s not in done]
         out.mkdir(parents=True, exist_ok=True)

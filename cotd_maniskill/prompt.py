@@ -4,6 +4,13 @@ An asset is an `object` image (one object rendered alone at the workspace centre
 `scene` image (several objects at given poses), each with rgb and segmentation for both views.
 Assets are rendered in the task's own scene: the other objects are hidden for the shot and
 every pose is restored afterwards, so the simulation state is untouched.
+
+How an object asset is framed is the env's `prompt_assets` style (`cotd_maniskill.asset_styles`):
+"zoomed" narrows each camera's field of view onto the object for the shot, so that it fills
+the image and its thinnest side is at least `MIN_THIN_PIXELS` wide (the 6 mm constraint line
+then shows a stretch of itself, a few pixels wide, at 32 px); "scene-scale" shows it as the
+camera sees it in the scene (a 3 cm block ~3 px at 64 px, the line ~0 px). Scene assets are
+always at scene scale: where things are is their content.
 """
 
 from __future__ import annotations
@@ -14,10 +21,16 @@ from typing import Literal, Sequence
 
 import numpy as np
 
+from cotd_maniskill.asset_styles import LEGACY_PROMPT_ASSETS
+from cotd_maniskill.assets.shapes import ALL_SHAPES
 from cotd_maniskill.tabletop_env import VIEWS, ObjectInfo, TabletopEnv, set_visible
 
 AssetKind = Literal["object", "scene"]
 ASSET_KINDS = ("object", "scene")
+#: A zoomed object asset shows its object's thinnest side at least this many pixels wide ...
+MIN_THIN_PIXELS = 4
+#: ... and its whole footprint (radius) with this margin, where the thin side allows.
+ZOOM_MARGIN = 1.25
 
 
 @dataclass
@@ -106,9 +119,9 @@ def render_asset(
     views: Sequence[str] = VIEWS,
 ) -> PromptAsset:
     """Render the named objects alone at the given (x, y, yaw), every other object and the
-    robot hidden.
+    robot hidden; an "object" asset framed as the env's `prompt_assets` style says.
 
-    Poses and visibility are restored afterwards; no physics step is taken."""
+    Poses, visibility and camera fields of view are restored afterwards; no physics step is taken."""
     base: TabletopEnv = env.unwrapped
     unknown = [n for n in placements if n not in base.object_info]
     if unknown:
@@ -122,8 +135,17 @@ def render_asset(
                 actor.set_pose(base.upright_pose(actor, (x, y), yaw))
             else:
                 set_visible(actor, False)
+        zoom = (kind == "object" and len(placements) == 1  # (PromptAsset refuses other counts)
+                and getattr(base, "prompt_assets", LEGACY_PROMPT_ASSETS) == "zoomed")
+        fovs = {v: base.scene.sensors[v].camera.fovy for v in views} if zoom else {}
+        if zoom:
+            (name,) = placements
+            for v in views:
+                base.scene.sensors[v].camera.set_fovy(zoomed_fovy(base, v, name, placements[name]), True)
         images = base.render_views(views, hide_robot=True)
     finally:
+        for v, fov in fovs.items():
+            base.scene.sensors[v].camera.set_fovy(fov, True)
         for name, actor in actors.items():
             actor.set_pose(saved[name])
             set_visible(actor, True)
@@ -137,6 +159,20 @@ def render_asset(
         images=images,
         segmentation_ids=seg_ids,
     )
+
+
+def zoomed_fovy(base: TabletopEnv, view: str, name: str, placement: tuple[float, float, float]) -> float:
+    """The vertical field of view (rad) of camera `view` that frames object `name` at `placement`:
+    the image spans 2 W at the object's distance, W the smaller of ZOOM_MARGIN x its radius and
+    what keeps its thinnest side MIN_THIN_PIXELS wide; never wider than the camera's own."""
+    spec = ALL_SHAPES[base.object_info[name].shape]
+    camera = base.scene.sensors[view].camera
+    eye = camera.get_global_pose().p[0].cpu().numpy()
+    centre = np.array([placement[0], placement[1], spec.rest_z()])
+    distance = float(np.linalg.norm(eye - centre))
+    thin = 2.0 * min(spec.footprint)
+    half = min(ZOOM_MARGIN * spec.radius, thin * camera.height / (2.0 * MIN_THIN_PIXELS))
+    return float(min(2.0 * np.arctan(half / distance), camera.fovy))
 
 
 def render_object_asset(env: TabletopEnv, name: str, views: Sequence[str] = VIEWS) -> PromptAsset:

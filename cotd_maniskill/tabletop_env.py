@@ -19,6 +19,7 @@ from mani_skill.utils.structs import Actor, Pose
 from mani_skill.utils.structs.types import SceneConfig, SimConfig
 from transforms3d.euler import euler2quat
 
+from cotd_maniskill.asset_styles import DEFAULT_PROMPT_ASSETS, check_prompt_assets
 from cotd_maniskill.assets.shapes import ALL_SHAPES, build_object, check_shape
 from cotd_maniskill.assets.textures import check_texture
 from cotd_maniskill.spatula import PandaSpatula
@@ -101,9 +102,11 @@ class TabletopEnv(BaseEnv):
         camera_size: int | tuple[int, int] = 128,
         hide_robot: bool = True,
         objects: Sequence = DEFAULT_OBJECTS,
+        prompt_assets: str = DEFAULT_PROMPT_ASSETS,
         **kwargs,
     ):
         ensure_vulkan()
+        self.prompt_assets = check_prompt_assets(prompt_assets)  # how prompt object assets are framed
         if robot_uids not in self.SUPPORTED_ROBOTS:
             raise ValueError(f"robot_uids must be one of {self.SUPPORTED_ROBOTS}, got {robot_uids!r}")
         height, width = (camera_size, camera_size) if isinstance(camera_size, int) else camera_size

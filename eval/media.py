@@ -37,7 +37,8 @@ from PIL import Image, ImageDraw, ImageFont
 from cotd_maniskill.inspect import describe_action
 from eval import cli_common as cc
 from eval.interface import end_effector_of, observe, prompt_sample
-from eval.policies import LOW_LEVELS, POLICY_KINDS, PolicySpec, image_spec, make_agent, training_seeds
+from eval.policies import (LOW_LEVELS, POLICY_KINDS, PolicySpec, image_spec, make_agent, prompt_assets_of,
+                           training_seeds)
 from eval.runner import DEFAULT_EVAL_SEED, EvalSetting, check_setting, run_episode
 
 GREEN, RED, BLACK, WHITE = (20, 130, 40), (190, 30, 30), (0, 0, 0), (255, 255, 255)
@@ -95,7 +96,7 @@ def record_episode(spec: PolicySpec, task: str, level: str, size: int | None, se
     res, _ = image_spec(spec)
     if camera_size is not None and res is not None and camera_size != res:
         raise ValueError(f"camera_size {camera_size} differs from the policy's image size {res}")
-    setting = EvalSetting(task, level, size, int(camera_size or res or 64))
+    setting = EvalSetting(task, level, size, int(camera_size or res or 64), prompt_assets_of(spec))
     trained = training_seeds(spec.run) if spec.run else None
     if trained and any(int(seed) in s for s in trained.get(task, {}).values()):
         print(f"note: seed {seed} is a training seed of {spec.run} for {task}", file=sys.stderr)

@@ -43,6 +43,7 @@ from safetensors import safe_open
 
 from agents.registry import Registry
 from agents.runs import POLICY_DIR, run_manifest, run_method
+from cotd_maniskill.asset_styles import DEFAULT_PROMPT_ASSETS, LEGACY_PROMPT_ASSETS
 from eval.interface import observe, prompt_sample, to_primitive
 
 POLICY_KINDS = Registry("policy kind")
@@ -160,6 +161,16 @@ def image_spec(spec: PolicySpec) -> tuple[int | None, tuple[str, ...]]:
         return None, ("front", "top")
     cfg = json.loads((policy_dir(spec.run) / "config.json").read_text())
     return int(cfg["data"]["image_size"]), tuple(cfg["data"]["views"])
+
+
+def prompt_assets_of(spec: PolicySpec) -> str:
+    """How the policy's prompts must be rendered: its training data's prompt asset style (from
+    its checkpoint's config; "scene-scale" for configs saved before the field), the default for
+    policies without a checkpoint."""
+    if not spec.run:
+        return DEFAULT_PROMPT_ASSETS
+    cfg = json.loads((policy_dir(spec.run) / "config.json").read_text())
+    return str(cfg["data"].get("prompt_assets", LEGACY_PROMPT_ASSETS))
 
 
 class Agent(abc.ABC):
@@ -347,5 +358,5 @@ class RandomKind(PolicyKind):
 
 
 __all__ = ["POLICY_KINDS", "LOW_LEVELS", "PolicyError", "PolicySpec", "PolicyKind", "policy_dir", "training_seeds",
-           "load_run_policy", "make_agent", "image_spec", "Agent", "RandomAgent", "CoTDiffusionAgent",
+           "load_run_policy", "make_agent", "image_spec", "prompt_assets_of", "Agent", "RandomAgent", "CoTDiffusionAgent",
            "OracleSubgoalAgent"]

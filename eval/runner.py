@@ -41,8 +41,9 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 from tqdm.auto import tqdm
 
+from cotd_maniskill.asset_styles import DEFAULT_PROMPT_ASSETS
 from eval.interface import from_primitive, observe
-from eval.policies import PolicySpec, image_spec, make_agent, training_seeds
+from eval.policies import PolicySpec, image_spec, make_agent, prompt_assets_of, training_seeds
 
 EPISODE_FIELDS = ("policy", "task", "level", "size", "seed", "success", "failure", "primitives", "executed",
                   "subgoals", "horizon", "budget", "seconds", "policy_s", "error")
@@ -61,13 +62,14 @@ class EvalSetting:
     level: str
     size: int | None
     camera_size: int
+    prompt_assets: str = DEFAULT_PROMPT_ASSETS  # as the policy's training data framed them
 
     def make_env(self):
         import tasks  # noqa: F401  (registers the packs)
         from tasks.oracle import make_task_env
 
         return make_task_env(self.task, level=self.level, size=self.size, camera_size=self.camera_size,
-                             obs_mode="none", sim_backend="physx_cpu")
+                             obs_mode="none", sim_backend="physx_cpu", prompt_assets=self.prompt_assets)
 
 
 def check_setting(task: str, level: str, size: int | None) -> tuple[str, str, int | None]:
@@ -236,7 +238,7 @@ def run_episodes(spec: PolicySpec, task: str, level: str, size: int | None, seed
     res, _ = image_spec(spec)
     if camera_size is not None and res is not None and camera_size != res:
         raise ValueError(f"camera_size {camera_size} differs from the policy's image size {res}")
-    setting = EvalSetting(task, level, size, int(camera_size or res or 64))
+    setting = EvalSetting(task, level, size, int(camera_size or res or 64), prompt_assets_of(spec))
     done: dict[tuple, dict] = {}
     if out is not None:
         out = Path(out)

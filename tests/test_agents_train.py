@@ -96,6 +96,14 @@ def test_one_config_with_dotted_overrides_and_named_mismatches(dataset):
         parse_overrides(["planner.optim.lr=fast"])
     with pytest.raises(ValueError, match=r"task_mix.*\['proportional', 'equal'\].*'even'"):
         CoTDiffusionConfig.from_preset("cpu-tiny", **{"data.task_mix": "even"})
+    with pytest.raises(ValueError, match=r"prompt_assets.*\['zoomed', 'scene-scale'\].*'cropped'"):
+        CoTDiffusionConfig.from_preset("cpu-tiny", **{"data.prompt_assets": "cropped"})
+    # a config saved before the field existed reads as the style of its time
+    saved = CoTDiffusionConfig.from_preset("cpu-tiny").to_dict()
+    del saved["data"]["prompt_assets"]
+    assert CoTDiffusionConfig.from_dict(saved).data.prompt_assets == "scene-scale"
+    assert CoTDiffusionConfig.from_preset("cpu-tiny").for_data(32, ("top",), prompt_assets="zoomed").data.prompt_assets \
+        == "zoomed"
     with pytest.raises(ValueError, match=r"embed_dim differs: .*planner\.embed_dim=64"):
         CoTDiffusionConfig.from_preset("cpu-tiny", **{"planner.embed_dim": 64})
     with pytest.raises(ValueError, match=r"image_size differs: data\.image_size=64, planner\.image_size=32"):

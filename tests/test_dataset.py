@@ -283,3 +283,21 @@ def test_inspect_broken_file(demos, tmp_path, capsys):
     captured = capsys.readouterr()
     assert f"{src.name}, episode traj_0: truncated HDF5" in captured.err
     assert "Traceback" not in captured.err + captured.out
+
+
+def test_the_prompt_asset_style_is_recorded_and_one_per_dataset(demos, dataset, tmp_path):
+    assert {f.prompt_assets for f in dataset.files} == {"zoomed"}  # gen_demos' default, from the JSON
+    older = tmp_path / "older"
+    shutil.copytree(demos["sweep"], older)
+    for json_path in older.glob("*.json"):
+        if json_path.name != "summary.json":  # a file made before the option names no style
+            meta = json.loads(json_path.read_text())
+            del meta["cotd"]["prompt_assets"]
+            json_path.write_text(json.dumps(meta))
+    assert {f.prompt_assets for f in KeyframeDataset(older).files} == {"scene-scale"}
+    with pytest.raises(DemoFileError, match=r"'scene-scale'.*'zoomed': one dataset needs one prompt_assets style"):
+        KeyframeDataset([demos["sweep"], older])
+    # gen_demos will not add episodes of another style to a directory
+    with pytest.raises(SystemExit, match=r"prompt_assets='zoomed' there, 'scene-scale' asked"):
+        gen_demos(["--task", "constraints", "--num-episodes", "3", "--obs-res", str(RES), "--chunk-size", "1",
+                   "--out", str(demos["sweep"]), "--prompt-assets", "scene-scale"])

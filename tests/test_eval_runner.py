@@ -4,6 +4,7 @@ of a live env (`eval.interface`), against demonstrations and a tiny trained poli
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -14,7 +15,7 @@ from cotd_maniskill import gen_demos
 from cotd_maniskill.dataset import KeyframeDataset
 from eval import runner
 from eval.interface import from_primitive, observe, prompt_sample, to_primitive
-from eval.policies import Agent, PolicyError, PolicySpec, make_agent
+from eval.policies import Agent, PolicyError, PolicySpec, make_agent, prompt_assets_of
 from eval.runner import EvalSetting, SeedOverlapError, check_seeds, read_records, run_episodes, summarize
 
 TASK = "PickInOrderThenRestore-v1"
@@ -206,3 +207,27 @@ def test_bad_input(tmp_path):
         PolicySpec("cotd", run=str(tmp_path / "empty"))
     with pytest.raises(PolicyError, match="no such run directory"):
         PolicySpec("cotd", run=str(tmp_path / "missing"))
+
+
+def test_prompts_are_rendered_as_the_runs_training_data_framed_them(tiny_run, tmp_path):
+    spec = PolicySpec("cotd", run=str(tiny_run))
+    assert json.loads((tiny_run / "policy" / "config.json").read_text())["data"]["prompt_assets"] == "zoomed"
+    assert prompt_assets_of(spec) == "zoomed"
+    older = tmp_path / "older"  # a run saved before the field existed: its data were scene-scale
+    shutil.copytree(tiny_run, older)
+    cfg = json.loads((older / "policy" / "config.json").read_text())
+    del cfg["data"]["prompt_assets"]
+    (older / "policy" / "config.json").write_text(json.dumps(cfg))
+    assert prompt_assets_of(PolicySpec("cotd", run=str(older))) == "scene-scale"
+    assert prompt_assets_of(PolicySpec("random")) == "zoomed"
+    images = {}
+    for style in ("zoomed", "scene-scale"):
+        env = EvalSetting(TASK, "L1", None, RES, style).make_env()
+        try:
+            env.reset(seed=SEEDS[0])
+            assert env.unwrapped.prompt_assets == style
+            asset = prompt_sample(env.unwrapped, ("top",))["assets"]["object"]
+            images[style] = int(np.isin(asset["segmentation"], list(asset["segmentation_ids"])).sum())
+        finally:
+            env.close()
+    assert images["zoomed"] > 10 * images["scene-scale"] > 0, images

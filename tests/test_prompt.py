@@ -105,9 +105,9 @@ def test_object_asset_shows_the_object_alone_and_leaves_the_env_unchanged(env, n
         assert (img["segmentation"] == own[name]).sum() >= 5, view
         robot = {int(link.per_scene_id[0]) for link in base.agent.robot.links}
         assert not robot & {int(i) for i in np.unique(img["segmentation"])}, view
-    # alone at the workspace centre: the top camera looks straight down at it
+    # alone at the workspace centre: the top camera, zoomed onto it, looks straight down at it
     rows, cols = np.nonzero(a.images["top"]["segmentation"] == own[name])
-    assert abs(rows.mean() - (SIZE - 1) / 2) < 3 and abs(cols.mean() - (SIZE - 1) / 2) < 3
+    assert abs(rows.mean() - (SIZE - 1) / 2) < SIZE / 8 and abs(cols.mean() - (SIZE - 1) / 2) < SIZE / 8
 
     # everything is visible again afterwards
     top = base.render_views(("top",))["top"]["segmentation"]
@@ -170,3 +170,60 @@ def test_prompt_meta_is_json(env):
     bowl_id = ids_of(env.unwrapped, ["bowl_3"])["bowl_3"]
     assert meta["assets"]["container"]["segmentation_ids"] == {str(bowl_id): "bowl_3"}
     assert "images" not in meta["assets"]["object"]  # no pixels in the meta
+
+
+# --------------------------------------------------------------------------------------------- #
+# legible at every resolution: zoomed object assets, scene assets at scene scale
+# --------------------------------------------------------------------------------------------- #
+#: Pixels of its object a zoomed object asset shows in every view, at every training resolution
+#: (measured: at least 50 at 32 px, the three-sided rectangle's thin bars in the top view).
+MIN_OBJECT_PIXELS = 40
+
+
+@pytest.mark.parametrize("res", [32, 64, 128])
+def test_every_tasks_prompt_assets_show_their_objects(res):
+    import tasks  # noqa: F401  (registers the packs)
+    from tasks import TASKS
+    from tasks.oracle import make_task_env
+
+    from cotd_maniskill.prompt import MIN_THIN_PIXELS
+
+    for task_id in sorted(TASKS):
+        env = make_task_env(task_id, camera_size=res)
+        try:
+            env.reset(seed=0)
+            base = env.unwrapped
+            assert base.prompt_assets == "zoomed"  # the default
+            for key, a in base.prompt.assets.items():
+                for view, img in a.images.items():
+                    seg = img["segmentation"]
+                    counts = {n: int((seg == i).sum()) for i, n in a.segmentation_ids.items()}
+                    where = f"{task_id} {key} {view} at {res} px"
+                    if a.kind == "object":
+                        assert min(counts.values()) >= MIN_OBJECT_PIXELS, (where, counts)
+                        rows, cols = np.nonzero(seg == next(iter(a.segmentation_ids)))
+                        if view == "top":  # the thinnest side is still a few pixels wide
+                            assert min(np.ptp(rows), np.ptp(cols)) + 1 >= MIN_THIN_PIXELS - 1, where
+                    else:  # where things are is a scene asset's content: at scene scale, each one visible
+                        assert min(counts.values()) >= 1, (where, counts)
+        finally:
+            env.close()
+
+
+def test_scene_scale_style_keeps_the_older_framing(make_tabletop):
+    objects = [ObjectSpec("small_block", "red"), ObjectSpec("constraint_line", "brown")]
+    sizes = {}
+    for style in ("zoomed", "scene-scale"):
+        env = make_tabletop(objects=objects, camera_size=SIZE, prompt_assets=style)
+        env.reset(seed=0)
+        base = env.unwrapped
+        fovs = {v: base.scene.sensors[v].camera.fovy for v in VIEWS}
+        a = render_object_asset(env, "small_block_0")
+        assert {v: base.scene.sensors[v].camera.fovy for v in VIEWS} == fovs  # the cameras are restored
+        sizes[style] = int((a.images["top"]["segmentation"] == next(iter(a.segmentation_ids))).sum())
+        line = render_object_asset(env, "constraint_line_1")
+        sizes[style + " line"] = int((line.images["top"]["segmentation"] == next(iter(line.segmentation_ids))).sum())
+    assert sizes["scene-scale"] < 10 < 10 * sizes["scene-scale"] < sizes["zoomed"]  # a 3 cm block: ~3 px wide
+    assert sizes["scene-scale line"] <= 4 < 40 <= sizes["zoomed line"]  # the 6 mm line: (almost) nothing
+    with pytest.raises(ValueError, match=r"prompt_assets must be one of \['zoomed', 'scene-scale'\]"):
+        make_tabletop(objects=objects, camera_size=SIZE, prompt_assets="cropped")
