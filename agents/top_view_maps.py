@@ -239,14 +239,15 @@ class MapOutput:
 
 
 class TopViewMaps(nn.Module):
-    """The Goal-Stack FCN and its pick and place streams (see the module docstring)."""
+    """The Goal-Stack FCN and its pick and place streams (see the module docstring); `image_planes`
+    is what the U-Net reads besides the end-effector planes (9: x, g and g - x)."""
 
-    def __init__(self, cfg: LowLevelConfig):
+    def __init__(self, cfg: LowLevelConfig, image_planes: int = 9):
         super().__init__()
         self.cfg = cfg
         self.grid = TopViewGrid(cfg)
         width = cfg.map_channels[0]
-        self.unet = TopViewUNet(9 + cfg.num_end_effectors, cfg.map_channels)
+        self.unet = TopViewUNet(image_planes + cfg.num_end_effectors, cfg.map_channels)
         self.pick = nn.Conv2d(width, 1, 1)
         self.place = nn.Sequential(*_conv(2 * width + 1, width), nn.Conv2d(width, width, 3, padding=1), nn.Mish(),
                                    nn.Conv2d(width, 1, 1))
@@ -257,14 +258,16 @@ class TopViewMaps(nn.Module):
 
     def encode(self, obs_rgb: torch.Tensor, goal_rgb: torch.Tensor, end_effector: torch.Tensor) -> torch.Tensor:
         check_images(self.cfg, obs_rgb=obs_rgb, goal_rgb=goal_rgb)
-        end_effector = check_end_effector(end_effector.to(obs_rgb.device), obs_rgb.shape[0], self.cfg.num_end_effectors)
         v = self.cfg.top_view_index
         obs = obs_rgb[:, v].float() / 127.5 - 1.0
         goal = goal_rgb[:, v].float() / 127.5 - 1.0
+        return self.unet(torch.cat([obs, goal, goal - obs, self.end_effector_planes(end_effector, obs)], dim=1))
+
+    def end_effector_planes(self, end_effector: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+        end_effector = check_end_effector(end_effector.to(like.device), like.shape[0], self.cfg.num_end_effectors)
         size = self.cfg.image_size
-        planes = F.one_hot(end_effector, self.cfg.num_end_effectors).to(obs.dtype)[:, :, None, None]
-        x = torch.cat([obs, goal, goal - obs, planes.expand(-1, -1, size, size)], dim=1)
-        return self.unet(x)
+        planes = F.one_hot(end_effector, self.cfg.num_end_effectors).to(like.dtype)[:, :, None, None]
+        return planes.expand(-1, -1, size, size)
 
     def _masked(self, logits: torch.Tensor) -> torch.Tensor:
         return logits.masked_fill(~self.grid.mask, MASKED)
@@ -311,3 +314,31 @@ class TopViewMaps(nn.Module):
             place_cm = ((refined_argmax(out.place_logits) - place_rc).norm(dim=1) * cm).mean().item()
         return pick_loss + place_loss, {"pick_loss": pick_loss.item(), "place_loss": place_loss.item(),
                                         "pick_cm": pick_cm, "place_cm": place_cm}
+
+
+class ConditionedTopViewMaps(TopViewMaps):
+    """The same maps with a vector for a goal: the U-Net reads the top view of x alone, and its
+    features are modulated per channel by the condition c (FiLM: F (1 + gamma(c)) + beta(c),
+    zero-initialised), e.g. an end-to-end policy's action query (`agents.baselines.vima`,
+    `vima.action_decoder="maps"`). Training draws no flips, reversals or recolourings: the
+    condition could not follow them."""
+
+    def __init__(self, cfg: LowLevelConfig, cond_dim: int):
+        super().__init__(cfg, image_planes=3)
+        self.film = nn.Linear(cond_dim, 2 * self.channels)
+        nn.init.zeros_(self.film.weight)
+        nn.init.zeros_(self.film.bias)
+
+    def encode(self, obs_rgb: torch.Tensor, cond: torch.Tensor, end_effector: torch.Tensor) -> torch.Tensor:
+        check_images(self.cfg, obs_rgb=obs_rgb)
+        obs = obs_rgb[:, self.cfg.top_view_index].float() / 127.5 - 1.0
+        features = self.unet(torch.cat([obs, self.end_effector_planes(end_effector, obs)], dim=1))
+        gamma, beta = self.film(cond.to(features.dtype)).chunk(2, dim=1)
+        return features * (1 + gamma[:, :, None, None]) + beta[:, :, None, None]
+
+    def training_forward(self, obs_rgb, cond, end_effector, action, generator=None):
+        action = action.float()
+        pick_rc, place_rc = self.grid.to_pixel(action[:, 0:2]), self.grid.to_pixel(action[:, 3:5])
+        out = self(obs_rgb, cond, end_effector, pick_rc=pick_rc)
+        map_loss, info = self.loss(out, pick_rc, place_rc)
+        return out, action, pick_rc, place_rc, map_loss, info

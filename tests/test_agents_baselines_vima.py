@@ -198,3 +198,38 @@ def test_gato_and_flamingo_are_vima_with_other_observation_tokens(dataset, full,
     for f in ("prev", "cur"):
         assert np.array_equal(policy.act(obs_of(sample, f)), loaded.act(obs_of(sample, f)))
     assert loaded.last_subgoal is None
+
+
+def test_the_project_map_head_as_vimas_action_decoder(dataset, full, batch, tmp_path):
+    policy = make_policy(dataset, **{"vima.action_decoder": "maps"})
+    assert policy.decoder.heads is None and policy.action_maps is not None
+    assert not policy.action_maps.cfg.flip_augment  # the query could not follow a flipped image
+    module = policy.set_stage("policy")
+    assert {id(p) for p in policy.action_maps.parameters()} <= {id(p) for p in module.parameters()}
+    optimizer = make_optimizer(module, policy.cfg.vima.optim)
+    policy.train()
+    history = []
+    for _ in range(40):
+        torch.manual_seed(0)
+        loss, info = policy(batch, "policy")
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        history.append(loss.item())
+    assert history[-1] < 0.5 * history[0], history
+    assert {"pick_cm", "place_cm", "turn_deg"} <= set(info)
+    # the query's output conditions the maps: the FiLM layer has learnt something
+    assert policy.action_maps.maps.film.weight.abs().sum() > 0
+    sample = full[0]
+    policy.reset(sample["prompt"])
+    action = policy.act(obs_of(sample))
+    ws = policy.action_maps.maps.grid.workspace
+    for x, y in (action[0:2], action[3:5]):  # never off the workspace
+        assert ws.x_min <= x <= ws.x_max and ws.y_min <= y <= ws.y_max
+    policy.save_pretrained(tmp_path / "maps")
+    loaded = VIMAPolicy.from_pretrained(tmp_path / "maps")
+    for p in (policy, loaded):
+        p.reset(sample["prompt"])
+    assert np.array_equal(policy.act(obs_of(sample)), loaded.act(obs_of(sample)))
+    with pytest.raises(ValueError, match=r"action_decoder must be one of \('bins', 'maps'\)"):
+        VIMAConfig.from_preset("cpu-tiny", **{"vima.action_decoder": "transport"})

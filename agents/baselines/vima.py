@@ -10,7 +10,11 @@ causal self-attention with cross-attention to the prompt (`agents.layers.CrossAt
 The query's output gives the next action through VIMA's action decoding: independent
 categorical heads per dimension, positions binned uniformly over the range of the training
 actions (`vima.position_bins`; 0.6 m of workspace in 64 bins is about 1 cm per bin), yaws
-binned over a turn (`vima.rotation_bins`), argmax at test time.
+binned over a turn (`vima.rotation_bins`), argmax at test time. `vima.action_decoder="maps"`
+instead decodes it with this project's low-level map head (`agents.heads.gcbc.MapGCBC` on
+`ConditionedTopViewMaps`: pick and place maps over the current top view, modulated by the
+query's output, the `low_level` part's map settings), so that "no subgoal" can be told apart
+from "a weaker action decoder".
 
 Trained by behaviour cloning over whole trajectories: a sample is step i of an episode with
 its history (keyframes x_0..x_{i-1}, primitives a_1..a_{i-1}; `KeyframeDataset.with_fields(
@@ -25,7 +29,7 @@ grounding and low-level parts are unused) with a `vima` part, `VIMADecoderConfig
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, ClassVar, Mapping
 
@@ -38,9 +42,11 @@ from torch import nn
 from agents.config import (SHARED_FIELDS, ConfigBase, CoTDiffusionConfig, OptimConfig, _preset, merge_dicts,
                            nest_overrides)
 from agents.encoder import MultimodalEncoder
+from agents.heads.gcbc import MapGCBC
 from agents.layers import CrossAttentionBlock, SelfAttentionBlock, mlp
 from agents.normalizer import ActionNormalizer
 from agents.policy import CONFIG_NAME, TOKENIZER_DIR, WEIGHTS_NAME, CoTDiffusionPolicy
+from agents.top_view_maps import ConditionedTopViewMaps
 
 STAGES = ("policy",)
 #: What VIMA turns off of a CoTDiffusion preset (its modules are not built).
@@ -62,6 +68,10 @@ OBSERVATION_TOKENS = ("objects", "patches", "resampled")
 #: How the decoder reads the prompt (`vima.prompt_in`): cross-attention in every block (VIMA,
 #: Flamingo) or as the prefix of one causal sequence (Gato).
 PROMPT_INPUTS = ("cross-attention", "prefix")
+#: How the action query's output becomes a primitive (`vima.action_decoder`): VIMA's categorical
+#: head per action dimension ("bins", the reference), or this project's low-level map head
+#: conditioned on it ("maps": pick / place maps over the top view, yaw bins at the chosen pixels).
+ACTION_DECODERS = ("bins", "maps")
 
 
 @dataclass
@@ -82,6 +92,7 @@ class VIMADecoderConfig(ConfigBase):
     prompt_in: str = "cross-attention"
     patch_size: int = 16
     resampler_latents: int = 4
+    action_decoder: str = "bins"
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(lr=1e-4, warmup_steps=7000, batch_size=128))
 
     def validate(self):
@@ -91,6 +102,7 @@ class VIMADecoderConfig(ConfigBase):
         self._fraction("dropout")
         self._one_of("observation", OBSERVATION_TOKENS)
         self._one_of("prompt_in", PROMPT_INPUTS)
+        self._one_of("action_decoder", ACTION_DECODERS)
 
 
 @dataclass
@@ -171,7 +183,7 @@ class VIMADecoder(nn.Module):
         self.norm = nn.LayerNorm(d)
         # per action dimension (x0, y0, yaw0, x1, y1, yaw1): its own categorical head
         self.heads = nn.ModuleList(nn.Linear(d, cfg.rotation_bins if dim in (2, 5) else cfg.position_bins)
-                                   for dim in range(6))
+                                   for dim in range(6)) if cfg.action_decoder == "bins" else None
 
     def forward(self, obs: torch.Tensor, obs_mask: torch.Tensor, actions: torch.Tensor,
                 prompt: torch.Tensor, prompt_mask: torch.Tensor, lengths: torch.Tensor | None = None) -> torch.Tensor:
@@ -220,7 +232,8 @@ class VIMAPolicy(CoTDiffusionPolicy):
     STAGE_PART = {"policy": "vima"}
     STAGE_FIELDS = {"policy": {"frames": ("x_prev",), "segmentation": True, "prompt": True, "history": True}}
     STAGE_CONFIG_PARTS = {"policy": ("object_encoder", "prompt_encoder", "observation", "vima")}
-    STAGE_WEIGHTS = {"policy": ("encoder.", "decoder.", "normalizer.", "patch_tokens.", "resampler.")}
+    STAGE_WEIGHTS = {"policy": ("encoder.", "decoder.", "normalizer.", "patch_tokens.", "resampler.",
+                                "action_maps.")}
     BUILT_ON = {"policy": ()}
 
     def build_modules(self, cfg: VIMAConfig) -> None:
@@ -230,6 +243,10 @@ class VIMAPolicy(CoTDiffusionPolicy):
         self.patch_tokens = None if cfg.vima.observation == "objects" else PatchTokens(
             cfg.vima, cfg.data.image_size, len(cfg.data.views), cfg.observation.num_end_effectors)
         self.resampler = Resampler(cfg.vima) if cfg.vima.observation == "resampled" else None
+        self.action_maps = None
+        if cfg.vima.action_decoder == "maps":  # the low-level head's maps, conditioned on the query
+            maps_cfg = replace(cfg.low_level, flip_augment=False, reverse_augment=False, colour_augment=False)
+            self.action_maps = MapGCBC(maps_cfg, ConditionedTopViewMaps(maps_cfg, cfg.vima.embed_dim))
 
     @property
     def device(self) -> torch.device:
@@ -242,8 +259,8 @@ class VIMAPolicy(CoTDiffusionPolicy):
     def stage_module(self, stage: str) -> nn.Module:
         if stage not in STAGES:
             raise ValueError(f"VIMA's stages are {list(STAGES)}, got {stage!r}")
-        return nn.ModuleList([m for m in (self.encoder, self.decoder, self.patch_tokens, self.resampler)
-                              if m is not None])
+        return nn.ModuleList([m for m in (self.encoder, self.decoder, self.patch_tokens, self.resampler,
+                                          self.action_maps) if m is not None])
 
     def prepare_stage(self, stage: str, dataset) -> None:
         """Fit the action bins' range to the training actions (before the first step)."""
@@ -325,7 +342,11 @@ class VIMAPolicy(CoTDiffusionPolicy):
         obs, obs_mask, acts, lengths = self._trajectory(list(batch["history_rgb"]), list(batch["history_seg"]),
                                                         end_effector, object_ids, list(batch["history_actions"]))
         prompt, prompt_mask = self.encoder.encode_prompt(list(batch["prompt"]))
-        logits = self.decoder.logits(self.decoder(obs, obs_mask, acts, prompt, prompt_mask, lengths))
+        h = self.decoder(obs, obs_mask, acts, prompt, prompt_mask, lengths)
+        if self.action_maps is not None:  # the current frame x_{i-1} is the last of the history
+            current = torch.stack([r[-1] for r in batch["history_rgb"]]).to(self.device)
+            return self.action_maps.loss(current, h, end_effector.to(self.device), batch["action"].to(self.device))
+        logits = self.decoder.logits(h)
         target = self.to_bins(batch["action"].to(self.device))
         losses = [F.cross_entropy(lg, target[:, k]) for k, lg in enumerate(logits)]
         loss = torch.stack(losses).sum()
@@ -361,8 +382,11 @@ class VIMAPolicy(CoTDiffusionPolicy):
         obs_tokens, obs_mask, acts, _ = self._trajectory(
             [torch.stack(loop["rgb"])], [torch.stack(loop["seg"])], o["end_effector"], o["object_ids"], [past])
         h = self.decoder(obs_tokens, obs_mask, acts, loop["prompt"], loop["prompt_mask"])
-        bins = torch.stack([lg.argmax(-1) for lg in self.decoder.logits(h)], dim=1)
-        action = self.from_bins(bins)[0]
+        if self.action_maps is not None:
+            action = self.action_maps.act(o["rgb"], h, o["end_effector"])[0]
+        else:
+            bins = torch.stack([lg.argmax(-1) for lg in self.decoder.logits(h)], dim=1)
+            action = self.from_bins(bins)[0]
         loop["actions"].append(action)
         self.last_info = {"steps": len(loop["actions"]), "done": False}
         return action.float().cpu().numpy()
@@ -382,7 +406,7 @@ class VIMAPolicy(CoTDiffusionPolicy):
 
     def num_parameters(self) -> dict[str, int]:
         parts = {"encoder": self.encoder, "decoder": self.decoder, "patch_tokens": self.patch_tokens,
-                 "resampler": self.resampler}
+                 "resampler": self.resampler, "action_maps": self.action_maps}
         parts = {k: m for k, m in parts.items() if m is not None}
         return {k: sum(p.numel() for p in m.parameters()) for k, m in parts.items()}
 

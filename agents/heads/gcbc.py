@@ -64,12 +64,14 @@ class VectorGCBC(nn.Module):
 
 
 class MapGCBC(nn.Module):
-    """Pick and place maps over the top view and yaw bins at the chosen pixels."""
+    """Pick and place maps over the top view and yaw bins at the chosen pixels. `maps`: the map
+    network (default the Goal-Stack `TopViewMaps`; a `ConditionedTopViewMaps` takes a vector
+    where the others take the subgoal image)."""
 
-    def __init__(self, cfg: LowLevelConfig):
+    def __init__(self, cfg: LowLevelConfig, maps: TopViewMaps | None = None):
         super().__init__()
         self.cfg = cfg
-        self.maps = TopViewMaps(cfg)
+        self.maps = TopViewMaps(cfg) if maps is None else maps
         c = self.maps.channels
         self.grasp_bins = YawBins(cfg.yaw_bins, math.pi)
         self.turn_bins = YawBins(cfg.yaw_bins, 2 * math.pi)
