@@ -29,7 +29,6 @@ from __future__ import annotations
 import gc
 import json
 import multiprocessing as mp
-import os
 import time
 import warnings
 import traceback

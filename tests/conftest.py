@@ -60,6 +60,35 @@ def one_torch_thread():
     torch.set_num_threads(threads)
 
 
+def fit_steps(policy, batch, stage: str, steps: int, ema: bool = False) -> tuple[list[float], dict]:
+    """`steps` optimiser steps of `policy`'s `stage` on one fixed batch (the same noise each
+    step), as training sets it up: only the stage's module trainable, its preset's optimiser;
+    with `ema`, the planner's EMA updated after each. Returns the losses and the last step's info."""
+    from agents.methods import STAGE_PART
+    from agents.planner import make_optimizer
+
+    module = policy.set_stage(stage)
+    optimizer = make_optimizer(module, policy.cfg.get(f"{STAGE_PART[stage]}.optim"))
+    policy.train()
+    history, info = [], {}
+    for _ in range(steps):
+        torch.manual_seed(0)
+        loss, info = policy(batch, stage)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        if ema:
+            policy.update_ema()
+        history.append(loss.item())
+    return history, info
+
+
+@pytest.fixture(scope="session")
+def fit():
+    """`fit_steps`: a few training steps of a policy's stage on one batch."""
+    return fit_steps
+
+
 @pytest.fixture(scope="module")
 def make_task():
     """A factory of task envs (`tasks.oracle.make_task_env(task, **kwargs)`), all closed at the

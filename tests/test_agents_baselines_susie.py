@@ -14,7 +14,6 @@ from agents import train
 from agents.baselines.susie import SuSIEConfig, SuSIEPolicy, text_only
 from agents.encoder import PromptEncoder
 from agents.methods import METHODS
-from agents.planner import make_optimizer
 from agents.runs import POLICY_DIR, run_method
 from cotd_maniskill.dataset import KeyframeDataset, collate
 from eval import cli_common as cc
@@ -72,24 +71,14 @@ def test_the_condition_is_the_prompts_text_only(dataset, batch):
     assert tokens.shape[:2] == mask.shape and tokens.shape[-1] == policy.cfg.planner.embed_dim
 
 
-def test_planner_loss_falls_and_trains_the_text_encoder_with_the_unet(dataset, batch):
+def test_planner_loss_falls_and_trains_the_text_encoder_with_the_unet(fit, dataset, batch):
     policy = make_policy(dataset)
     module = policy.set_stage("planner")
     text_before = {k: v.clone() for k, v in policy.planner.text.state_dict().items()}
     trainable = {id(p) for p in policy.parameters() if p.requires_grad}
     assert trainable == {id(p) for p in module.parameters()}
     assert {id(p) for p in policy.planner.text.parameters()} <= trainable
-    optimizer = make_optimizer(module, policy.cfg.planner.optim)
-    policy.train()
-    history = []
-    for _ in range(30):
-        torch.manual_seed(0)
-        loss, info = policy(batch, "planner")
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        policy.update_ema()
-        history.append(loss.item())
+    history, info = fit(policy, batch, "planner", 30, ema=True)
     assert history[-1] < 0.8 * history[0], history
     assert "loss_forward" in info and "loss_backward" not in info  # forward generation only
     assert any(not torch.equal(text_before[k], v) for k, v in policy.planner.text.state_dict().items())

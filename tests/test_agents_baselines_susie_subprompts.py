@@ -14,7 +14,6 @@ import torch
 from agents import train
 from agents.baselines.susie_subprompts import SuSIESubpromptsConfig, SuSIESubpromptsPolicy, text_prompt
 from agents.methods import METHODS
-from agents.planner import make_optimizer
 from agents.runs import POLICY_DIR, run_method
 from cotd_maniskill.dataset import KeyframeDataset, collate
 from eval.policies import CoTDiffusionAgent
@@ -54,21 +53,12 @@ def test_every_keyframe_has_its_stored_sub_prompt(dataset):
         assert "three sided rectangle" in sample["subprompt"]
 
 
-def test_the_condition_is_the_steps_sub_prompt_and_the_loss_falls(dataset):
+def test_the_condition_is_the_steps_sub_prompt_and_the_loss_falls(fit, dataset):
     batch = collate([dataset[i] for i in range(len(dataset))])
     policy = make_policy(dataset)
     assert METHODS.get("susie-subprompts").stages == ("planner", "low-level")
     assert not policy.STAGE_FIELDS["planner"]["prompt"]  # the multimodal prompt is not read
-    module = policy.set_stage("planner")
-    optimizer = make_optimizer(module, policy.cfg.planner.optim)
-    history = []
-    for _ in range(30):
-        torch.manual_seed(0)
-        loss, _ = policy(batch, "planner")
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        history.append(loss.item())
+    history, _ = fit(policy, batch, "planner", 30)
     assert history[-1] < 0.8 * history[0], history
     # a different sub-prompt is a different condition
     a, _ = policy.planner.text([text_prompt(batch["subprompt"][0])])

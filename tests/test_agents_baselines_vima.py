@@ -12,7 +12,6 @@ import torch
 from agents import train
 from agents.baselines.vima import VIMAConfig, VIMAPolicy
 from agents.methods import METHODS
-from agents.planner import make_optimizer
 from agents.runs import POLICY_DIR, run_method
 from cotd_maniskill.dataset import KeyframeDataset, collate
 from eval import cli_common as cc
@@ -110,20 +109,11 @@ def test_a_shorter_trajectory_reads_the_same_alone_and_padded_in_a_batch(dataset
     assert torch.allclose(alone[0], batched[1], atol=1e-5)
 
 
-def test_loss_falls_and_the_bins_are_learnt(dataset, batch):
+def test_loss_falls_and_the_bins_are_learnt(fit, dataset, batch):
     policy = make_policy(dataset)
-    module = policy.set_stage("policy")
-    optimizer = make_optimizer(module, policy.cfg.vima.optim)
-    policy.train()
-    history, first = [], None
-    for _ in range(40):
-        torch.manual_seed(0)
-        loss, info = policy(batch, "policy")
-        first = first or info
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        history.append(loss.item())
+    history, first = fit(policy, batch, "policy", 1)
+    more, info = fit(policy, batch, "policy", 39)
+    history += more
     assert history[-1] < 0.5 * history[0], history
     assert info["bin_acc"] > first["bin_acc"] and info["bin_acc"] > 0.5
 
@@ -165,7 +155,7 @@ def test_trains_as_a_method_and_is_evaluated(sweep_demos, tmp_path):
 
 
 @pytest.mark.parametrize("method, tokens_per_frame", [("gato", 2 * 4), ("flamingo", 4)])
-def test_gato_and_flamingo_are_vima_with_other_observation_tokens(dataset, full, batch, tmp_path, method,
+def test_gato_and_flamingo_are_vima_with_other_observation_tokens(fit, dataset, full, batch, tmp_path, method,
                                                                   tokens_per_frame):
     m = METHODS.get(method)
     torch.manual_seed(0)
@@ -179,17 +169,7 @@ def test_gato_and_flamingo_are_vima_with_other_observation_tokens(dataset, full,
                                              torch.tensor([int(sample["end_effector"])]), None)
     # 32 px views in 16 px patches: 4 per view (gato); flamingo resamples them into 4 latents
     assert tokens.shape == (1, tokens_per_frame, cfg.vima.embed_dim) and bool(mask.all())
-    module = policy.set_stage("policy")
-    optimizer = make_optimizer(module, cfg.vima.optim)
-    policy.train()
-    history = []
-    for _ in range(30):
-        torch.manual_seed(0)
-        loss, _ = policy(batch, "policy")
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        history.append(loss.item())
+    history, _ = fit(policy, batch, "policy", 30)
     assert history[-1] < 0.6 * history[0], history
     policy.save_pretrained(tmp_path / method)
     loaded = m.load(tmp_path / method)
@@ -200,22 +180,13 @@ def test_gato_and_flamingo_are_vima_with_other_observation_tokens(dataset, full,
     assert loaded.last_subgoal is None
 
 
-def test_the_project_map_head_as_vimas_action_decoder(dataset, full, batch, tmp_path):
+def test_the_project_map_head_as_vimas_action_decoder(fit, dataset, full, batch, tmp_path):
     policy = make_policy(dataset, **{"vima.action_decoder": "maps"})
     assert policy.decoder.heads is None and policy.action_maps is not None
     assert not policy.action_maps.cfg.flip_augment  # the query could not follow a flipped image
     module = policy.set_stage("policy")
     assert {id(p) for p in policy.action_maps.parameters()} <= {id(p) for p in module.parameters()}
-    optimizer = make_optimizer(module, policy.cfg.vima.optim)
-    policy.train()
-    history = []
-    for _ in range(40):
-        torch.manual_seed(0)
-        loss, info = policy(batch, "policy")
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        history.append(loss.item())
+    history, info = fit(policy, batch, "policy", 40)
     assert history[-1] < 0.5 * history[0], history
     assert {"pick_cm", "place_cm", "turn_deg"} <= set(info)
     # the query's output conditions the maps: the FiLM layer has learnt something

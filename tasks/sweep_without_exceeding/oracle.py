@@ -43,7 +43,6 @@ from tasks.base import POSITION_TOLERANCE
 from tasks.geometry import Box, boxes_overlap, perpendicular, segment_box
 from tasks.sweep_without_exceeding.scene import (
     BLOCK_HALF,
-    LINE_HALF,
     X_OPEN,
     Y_INNER,
     ZONE_DEPTH_MAX,
