@@ -997,6 +997,29 @@ class CoTDiffusionConfig(ConfigBase):
         """A copy with overrides as `from_preset` takes them (validated again)."""
         return type(self).from_dict(merge_dicts(self.to_dict(), nest_overrides(overrides)))
 
+    #: The key of the saved config.json that names its class (so that a policy of one method is
+    #: never read as another's: `load` refuses it, naming both).
+    CLASS_KEY: ClassVar[str] = "config_class"
+
+    def save(self, path: str | os.PathLike):
+        with open(path, "w") as fh:
+            json.dump({**self.to_dict(), self.CLASS_KEY: type(self).__name__}, fh, indent=2, sort_keys=True)
+            fh.write("\n")
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "CoTDiffusionConfig":
+        """The config saved in `path`; one saved by another method's config class is refused,
+        naming both methods (files saved before the class was recorded are read as `cls`)."""
+        with open(path) as fh:
+            data = json.load(fh)
+        saved = data.pop(cls.CLASS_KEY, cls.__name__) if isinstance(data, dict) else cls.__name__
+        if saved != cls.__name__:
+            known = {c.__name__: c for c in _subclasses(CoTDiffusionConfig)}
+            method = known[saved].METHOD if saved in known else "an unknown method"
+            raise ValueError(f"{path} is the config of a {method} policy ({saved}), not of {cls.METHOD} "
+                             f"({cls.__name__}): load it with its own method")
+        return cls.from_dict(data)
+
     def for_data(self, image_size: int, views, keep: typing.Iterable[str] = (),
                  prompt_assets: str | None = None) -> "CoTDiffusionConfig":
         """A copy whose image sizes and view counts are those of the data (`image_size` px,
@@ -1014,6 +1037,10 @@ class CoTDiffusionConfig(ConfigBase):
             changes["low_level.top_view_index"] = views.index("top")
             changes["grounding.top_view_index"] = views.index("top")
         return self.with_overrides(**{p: v for p, v in changes.items() if p not in keep})
+
+
+def _subclasses(cls: type) -> list[type]:
+    return [cls] + [s for sub in cls.__subclasses__() for s in _subclasses(sub)]
 
 
 def nest_overrides(overrides: dict[str, Any]) -> dict[str, Any]:

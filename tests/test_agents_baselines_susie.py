@@ -102,6 +102,10 @@ def test_act_always_draws_a_subgoal_and_save_load_repeats_it(dataset, tmp_path):
     policy.save_pretrained(tmp_path / "policy")
     loaded = SuSIEPolicy.from_pretrained(tmp_path / "policy")
     assert isinstance(loaded.cfg, SuSIEConfig) and loaded.cfg == policy.cfg
+    # a policy of one method is never read as another's: the error names both
+    for other, name in ((METHODS.get("vima").policy_class, "VIMA"), (METHODS.get("cotd").policy_class, "CoTDiffusion")):
+        with pytest.raises(ValueError, match=rf"config of a SuSIE policy \(SuSIEConfig\), not of {name}"):
+            other.from_pretrained(tmp_path / "policy")
     for p in (policy, loaded):
         p.reset(sample["prompt"], obs_of(sample, "0"), seed=3)
     a, b = policy.act(obs_of(sample, "prev")), loaded.act(obs_of(sample, "prev"))
