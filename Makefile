@@ -53,7 +53,7 @@ demo: setup
 	$(PY) -m cotd_maniskill.inspect outputs/pipeline/demos/train --out outputs/pipeline/demos_contact_sheet.png
 
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --maxprocesses 4 --dist loadfile
 
 bench: setup
 	$(PY) -m cotd_maniskill.bench primitives

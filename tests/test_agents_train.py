@@ -220,7 +220,9 @@ def test_save_then_load_gives_identical_outputs(dataset, batch, tmp_path):
     path = policy.save_pretrained(tmp_path / "policy")
     assert {p.name for p in path.iterdir()} == {"config.json", "model.safetensors", "tokenizer", "samplers.json",
                                                 "normalizer.json"}
-    assert json.loads((path / "config.json").read_text()) == json.loads(json.dumps(policy.cfg.to_dict()))
+    saved = json.loads((path / "config.json").read_text())
+    assert saved.pop("config_class") == "CoTDiffusionConfig"  # what load checks: a policy of its own method
+    assert saved == json.loads(json.dumps(policy.cfg.to_dict()))
     weights = load_file(str(path / "model.safetensors"))
     assert torch.equal(weights["low_level.normalizer.scale"], policy.low_level.normalizer.scale)
     loaded = CoTDiffusionPolicy.from_pretrained(path)
