@@ -104,10 +104,14 @@ class SuSIEPolicy(CoTDiffusionPolicy):
         if stage == "low-level":
             return super().forward(batch, stage, generator)
         x_prev, x_cur = batch["x_prev"].to(self.device), batch["x_cur"].to(self.device)
-        tokens, mask = self.planner.encode_text(batch["prompt"])
+        tokens, mask = self.planner.text(self.instructions(batch))
         forward = torch.full((len(x_prev),), VisualPlanner.FORWARD, dtype=torch.long, device=self.device)
         return self.planner(x_cond=x_prev, x_target=x_cur, cond_tokens=tokens, cond_mask=mask.bool(),
                             direction=forward, generator=generator)
+
+    def instructions(self, batch: Mapping[str, Any]) -> list[dict[str, Any]]:
+        """The text condition of each sample in training: its prompt's text pieces."""
+        return [text_only(p) for p in batch["prompt"]]
 
     def grounding_maps(self, *args, **kwargs):
         raise RuntimeError("SuSIE has no grounding module")

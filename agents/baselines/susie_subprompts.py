@@ -21,7 +21,6 @@ import numpy as np
 import torch
 
 from agents.baselines.susie import STAGES, SuSIEConfig, SuSIEPolicy
-from agents.planner import VisualPlanner
 
 
 def text_prompt(text: str) -> dict[str, Any]:
@@ -54,21 +53,13 @@ class SuSIESubpromptsPolicy(SuSIEPolicy):
                     f"a new --out)")
         super().prepare_stage(stage, dataset)
 
-    def forward(self, batch: Mapping[str, Any], stage: str,
-                generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, float]]:
-        """The planner's denoising loss of x_i given x_{i-1} and the sub-prompt of step i."""
-        self.stage_module(stage)
-        if stage == "low-level":
-            return super().forward(batch, stage, generator)
+    def instructions(self, batch: Mapping[str, Any]) -> list[dict[str, Any]]:
+        """The text condition of each sample in training: the sub-prompt of its step."""
         subprompts: Sequence[str | None] = batch["subprompt"]
         if any(t is None for t in subprompts):
             raise ValueError("a sample without a sub-prompt (demos made before they were stored): make them again "
                              "with python -m cotd_maniskill.gen_demos")
-        x_prev, x_cur = batch["x_prev"].to(self.device), batch["x_cur"].to(self.device)
-        tokens, mask = self.planner.text([text_prompt(t) for t in subprompts])
-        forward = torch.full((len(x_prev),), VisualPlanner.FORWARD, dtype=torch.long, device=self.device)
-        return self.planner(x_cond=x_prev, x_target=x_cur, cond_tokens=tokens, cond_mask=mask.bool(),
-                            direction=forward, generator=generator)
+        return [text_prompt(t) for t in subprompts]
 
     @torch.no_grad()
     def act(self, obs: Mapping[str, Any]) -> np.ndarray | None:
