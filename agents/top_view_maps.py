@@ -320,8 +320,8 @@ class ConditionedTopViewMaps(TopViewMaps):
     """The same maps with a vector for a goal: the U-Net reads the top view of x alone, and its
     features are modulated per channel by the condition c (FiLM: F (1 + gamma(c)) + beta(c),
     zero-initialised), e.g. an end-to-end policy's action query (`agents.baselines.vima`,
-    `vima.action_decoder="maps"`). Training draws no flips, reversals or recolourings: the
-    condition could not follow them."""
+    `vima.action_decoder="maps"`). Its config must turn flips, reversals and recolourings off:
+    the condition could not follow them."""
 
     def __init__(self, cfg: LowLevelConfig, cond_dim: int):
         super().__init__(cfg, image_planes=3)
@@ -335,10 +335,3 @@ class ConditionedTopViewMaps(TopViewMaps):
         features = self.unet(torch.cat([obs, self.end_effector_planes(end_effector, obs)], dim=1))
         gamma, beta = self.film(cond.to(features.dtype)).chunk(2, dim=1)
         return features * (1 + gamma[:, :, None, None]) + beta[:, :, None, None]
-
-    def training_forward(self, obs_rgb, cond, end_effector, action, generator=None):
-        action = action.float()
-        pick_rc, place_rc = self.grid.to_pixel(action[:, 0:2]), self.grid.to_pixel(action[:, 3:5])
-        out = self(obs_rgb, cond, end_effector, pick_rc=pick_rc)
-        map_loss, info = self.loss(out, pick_rc, place_rc)
-        return out, action, pick_rc, place_rc, map_loss, info

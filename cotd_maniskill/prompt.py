@@ -21,7 +21,6 @@ from typing import Literal, Sequence
 
 import numpy as np
 
-from cotd_maniskill.asset_styles import LEGACY_PROMPT_ASSETS
 from cotd_maniskill.assets.shapes import ALL_SHAPES
 from cotd_maniskill.tabletop_env import VIEWS, ObjectInfo, TabletopEnv, set_visible
 
@@ -136,7 +135,7 @@ def render_asset(
             else:
                 set_visible(actor, False)
         zoom = (kind == "object" and len(placements) == 1  # (PromptAsset refuses other counts)
-                and getattr(base, "prompt_assets", LEGACY_PROMPT_ASSETS) == "zoomed")
+                and base.prompt_assets == "zoomed")
         fovs = {v: base.scene.sensors[v].camera.fovy for v in views} if zoom else {}
         if zoom:
             (name,) = placements
