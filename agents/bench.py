@@ -203,7 +203,8 @@ def main(argv=None) -> dict[str, Any]:
     t.add_argument("--threads", type=int, default=None, help="torch threads (the trainer's default: 1 on CPU)")
     t.add_argument("--batch-size", type=int, default=None, help="per-process batch (default: the preset's)")
     t.add_argument("--low-level", default="gcbc", choices=head_names(), help="low-level head (agents.heads)")
-    t.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides (agents.train --set)")
+    t.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
+                   help="config overrides (agents.train --set; repeatable)")
     t.add_argument("--out", type=Path, default=None, help="keep the run here (default: a temporary directory)")
     t.add_argument("--mixed-precision", nargs="+", default=["no"], choices=("no", "bf16", "fp16"),
                    help="autocast setting(s) of the trainer; several are run one after the other and compared")

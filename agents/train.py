@@ -400,8 +400,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="continue RUN/checkpoint (start fresh if there is none)")
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="config overrides by dotted path, e.g. planner.guidance_scale=3.0 low_level.dp_layers=4")
+    p.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
+                   help="config overrides by dotted path, e.g. planner.guidance_scale=3.0 low_level.dp_layers=4 "
+                        "(repeatable: every --set adds to the list)")
     p.add_argument("--save-every", type=int, default=500, help="checkpoint every N steps (and at each stage's end)")
     p.add_argument("--log-every", type=int, default=1, help="write metrics every N steps")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: 1 on CPU, torch's on GPU)")

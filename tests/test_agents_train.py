@@ -121,6 +121,14 @@ def test_one_config_with_dotted_overrides_and_named_mismatches(dataset):
         ("low_level.head", "dp", "gcbc")]
 
 
+def test_repeated_set_flags_add_up():
+    # each --set adds its overrides: a second one must not silently replace the first
+    args = train.parse_args(["--set", "alignment.optim.total_steps=500", "planner.guidance_scale=2",
+                                    "--set", "planner.optim.total_steps=800"])
+    assert args.set == ["alignment.optim.total_steps=500", "planner.guidance_scale=2", "planner.optim.total_steps=800"]
+    assert train.parse_args([]).set == []
+
+
 def test_agents_never_import_tasks():
     for path in sorted((ROOT / "agents").rglob("*.py")):
         assert not re.search(r"^\s*(from|import)\s+tasks\b", path.read_text(), re.M), path.name

@@ -18,7 +18,7 @@ from cotd_maniskill.assets.shapes import SHAPES
 from tasks.geometry import yaw_error
 from tasks.oracle import make_task_env, run_oracle
 from tasks.rearrange_then_restore import env as R
-from tasks.rearrange_then_restore.oracle import stable_grasps
+from tasks.rearrange_then_restore.oracle import stable_grasps, world_grasps
 
 TASK = "RearrangeThenRestore-v1"
 
@@ -317,6 +317,20 @@ def test_oracle_moves_a_distractor_off_a_goal_first(env):
     _check_rollout(rollout)
     first_pick = np.array(rollout.actions[0]["pose0_position"])
     assert np.linalg.norm(starts - first_pick, axis=1).min() < 0.05  # a distractor is picked first
+
+
+def test_oracle_plans_ahead(env):
+    """The dry run of the primitive's motion plans answers (the oracle skips grasps it rejects):
+    a reachable move plans, a place beyond the arm's reach and a pick at an empty spot do not."""
+    env.reset(seed=0)
+    base = env.unwrapped
+    _, name, dest, _, _ = base.pending_moves()[0]
+    x, y, closing, _ = world_grasps(base.object_info[name].shape, base._p(name)[:2], base._yaw(name))[0]
+    assert base.oracle._plans_exist((x, y), closing, dest, closing) is True
+    assert base.oracle._plans_exist((x, y), closing, (0.9, 0.0), closing) is False
+    empty = np.array([0.08, 0.28])
+    assert min(np.linalg.norm(base._p(n)[:2] - empty) for n in base._actors) > 0.06
+    assert base.oracle._plans_exist(empty, closing, dest, closing) is False
 
 
 def test_oracle_solves_l3(env_l3):

@@ -300,18 +300,15 @@ class RearrangeOracle:
         """Dry run of the pick_place primitive's motion planning from the arm's current joint
         positions, without simulating: the yaws it would choose, then a plan for each of its
         moves (above the pick, down, up, above the place, down) from the end of the previous one.
-        False if some move has no plan; None if it cannot tell (not pd_joint_pos, or the
-        primitive's internals changed).
+        False if some move has no plan or no grasp yaw has IK solutions; None if it cannot
+        tell (not pd_joint_pos).
 
         The primitive chooses a closing yaw or its flip by joint margins and fails when the move
         it then plans is impossible (about 3 % of moves at 12 targets); this lets the oracle take
         another grasp before spending a primitive on it."""
-        try:
-            return self._dry_run(np.asarray(xy0, float), float(yaw0), np.asarray(xy1, float), float(yaw1))
-        except Exception:  # noqa: BLE001 - advisory only
-            return None
+        return self._dry_run(np.asarray(xy0, float), float(yaw0), np.asarray(xy1, float), float(yaw1))
 
-    def _dry_run(self, xy0, yaw0, xy1, yaw1) -> bool:
+    def _dry_run(self, xy0, yaw0, xy1, yaw1) -> bool | None:
         from cotd_maniskill import primitives as P
 
         if self.env.control_mode != "pd_joint_pos":
@@ -338,14 +335,19 @@ class RearrangeOracle:
                     ((*p0, transit_z), yaw_pick, False), ((*p1, transit_z), yaw_place, True),
                     ((*p1, place_z), yaw_place, False)]
 
-        candidates = []
-        for yaw_pick in (P.wrap_angle(yaw0), P.wrap_angle(yaw0 + np.pi)):  # the primitive's first try
-            candidates.append((yaw_pick, P.wrap_angle(yaw_pick + delta)))
-            if P._looks_same_turned_by_pi(self, actor):
-                candidates.append((yaw_pick, P.wrap_angle(yaw_pick + delta + np.pi)))
-        chosen = ex._best_yaws(candidates, lambda a, b: [(xyz, yaw) for xyz, yaw, _ in waypoints(a, b)])
-        if chosen is None:
-            return True  # the primitive turns the grasp by 90 / 45 degrees then: cannot tell
+        # as the primitive: the first grasp yaw offset whose waypoints chain by IK is the one it moves by
+        symmetric_pi = P._looks_same_turned_by_pi(self.env, actor)
+        for offset in P.GRASP_YAW_OFFSETS:
+            candidates = []
+            for yaw_pick in (P.wrap_angle(yaw0 + offset), P.wrap_angle(yaw0 + offset + np.pi)):
+                candidates.append((yaw_pick, P.wrap_angle(yaw_pick + delta)))
+                if symmetric_pi:
+                    candidates.append((yaw_pick, P.wrap_angle(yaw_pick + delta + np.pi)))
+            chosen = ex._best_yaws(candidates, lambda a, b: [(xyz, yaw) for xyz, yaw, _ in waypoints(a, b)])
+            if chosen is not None:
+                break
+        else:
+            return False  # no IK solution at any offset: the primitive is unreachable
         q = m.qpos()
         dt = self.env.control_timestep
         for xyz, yaw, transit in waypoints(*chosen):
