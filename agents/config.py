@@ -18,7 +18,9 @@ Presets (`PRESETS[preset][part]` = the fields that differ from the dataclass def
 are the paper's values):
 
 - `cpu-tiny`: tests (dims 32, 1 layer, 16 px crops, 32 px images);
-- `cpu-small`: CPU training runs (dims 128, 2 layers, 32 px crops, 64 px images);
+- `cpu-small`: CPU training runs (dims 128, 2 layers, 32 px crops, 64 px images); its step
+  counts are the measured recipe (low-level 600, alignment 500, planner 800 steps: about 2 h
+  on one CPU thread), so `--preset cpu-small --stage all` is the whole training;
 - `paper`: the reference's §E / Table 4 (t5-base dims 768, ViT 4 layers x 24 heads, fusion
   3 self-attention blocks x 8 heads, cross-attention 3 blocks x 8 heads, DDIM 50, CFG 2.0,
   EMA 0.999, 128 px).
@@ -840,7 +842,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
                            "adapter_hidden": 128, "max_vocab_size": 1000},
         "observation": {"hidden": 128},
         "alignment": {"fusion_layers": 2, "fusion_heads": 4, "cross_layers": 2, "cross_heads": 4, "mlp_ratio": 2.0,
-                      "optim": dict(lr=1e-3, warmup_steps=50, total_steps=10_000, batch_size=16)},
+                      "optim": dict(lr=1e-3, warmup_steps=50, total_steps=500, batch_size=16)},
         "mask_decoder": {"channels": 128, "min_channels": 16},
         "progress_head": {"hidden": 128},
         "grounding": {"enabled": True, "channels": (16, 32, 64)},
@@ -849,13 +851,13 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             layers_per_block=1, cross_attention_dim=128, attention_heads=4, norm_num_groups=16,
             prediction_type="sample", target="residual", zero_init_output=True, change_weight=100.0,
             change_weight_end=2.0, grounding_maps=True,
-            optim=dict(lr=1e-3, warmup_steps=50, total_steps=20_000, batch_size=8),
+            optim=dict(lr=1e-3, warmup_steps=50, total_steps=800, batch_size=8),
         ),
         "low_level": dict(
             encoder="top-view-maps", map_channels=(16, 32, 64),
             patch_size=8, dim=128, encoder_layers=2, heads=4, fusion_blocks=2,
             mlp_hidden=256, dp_hidden=256, dp_layers=4, dp_prediction_type="sample",
-            optim=dict(lr=1e-3, warmup_steps=50, total_steps=50_000, batch_size=16),
+            optim=dict(lr=1e-3, warmup_steps=50, total_steps=600, batch_size=16),
         ),
         "inference": {"sampler": "dpm++", "sampling_steps": 5, "done_from": "grounding", "count_reached_only": True},
     }),

@@ -2,9 +2,9 @@
 
     python -m agents.train --low-level dp         # data/demos (gen_demos' output) -> runs/cotd-<time>
     python -m agents.train --data data/demos --out runs/tiny --preset cpu-tiny --stage all --steps 200
-    python -m agents.train --data data/demos --out runs/small --preset cpu-small --stage align --steps 10000
+    python -m agents.train --data data/demos --out runs/small --preset cpu-small --stage all   # its recipe
     python -m agents.train --data data/demos --out runs/small --preset cpu-small --stage planner \\
-        --steps 20000 --resume --set planner.guidance_scale=3.0        # continues the same run
+        --steps 2000 --resume --set planner.guidance_scale=3.0         # continues the same run
     accelerate launch --num_processes 8 -m agents.train --data ... --preset paper --stage planner ...
 
 Defaults: `--data data/demos` (where `python -m cotd_maniskill.gen_demos` writes), `--out` a new

@@ -56,7 +56,7 @@ VIMA_PRESETS: dict[str, dict[str, Any]] = {
     "cpu-tiny": {"layers": 2, "heads": 2, "optim": {"lr": 1e-3, "warmup_steps": 10, "batch_size": 8,
                                                     "total_steps": 200}},
     "cpu-small": {"layers": 4, "heads": 4, "optim": {"lr": 3e-4, "warmup_steps": 100, "batch_size": 16,
-                                                     "total_steps": 5000}},
+                                                     "total_steps": 3000}},
     "paper": {"layers": 11, "heads": 12, "optim": {"lr": 1e-4, "warmup_steps": 7000, "batch_size": 128,
                                                    "total_steps": 50_000}},
 }
