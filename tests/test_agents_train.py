@@ -124,7 +124,7 @@ def test_one_config_with_dotted_overrides_and_named_mismatches(dataset):
 def test_repeated_set_flags_add_up():
     # each --set adds its overrides: a second one must not silently replace the first
     args = train.parse_args(["--set", "alignment.optim.total_steps=500", "planner.guidance_scale=2",
-                                    "--set", "planner.optim.total_steps=800"])
+                              "--set", "planner.optim.total_steps=800"])
     assert args.set == ["alignment.optim.total_steps=500", "planner.guidance_scale=2", "planner.optim.total_steps=800"]
     assert train.parse_args([]).set == []
 
