@@ -205,7 +205,9 @@ def main(argv=None) -> dict[str, Any]:
     t.add_argument("--low-level", default="gcbc", choices=head_names(), help="low-level head (agents.heads)")
     t.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE",
                    help="config overrides (agents.train --set; repeatable)")
-    t.add_argument("--out", type=Path, default=None, help="keep the run here (default: a temporary directory)")
+    t.add_argument("--out", type=Path, default=None,
+                   help="keep the run here, OUT/<setting> for several --mixed-precision settings "
+                        "(default: a temporary directory)")
     t.add_argument("--mixed-precision", nargs="+", default=["no"], choices=("no", "bf16", "fp16"),
                    help="autocast setting(s) of the trainer; several are run one after the other and compared")
     ll = sub.add_parser("low-level", help="held-out per-primitive errors of a run's low-level head")
@@ -232,12 +234,12 @@ def main(argv=None) -> dict[str, Any]:
         value = getattr(args, name, None)
         if value is not None and value <= 0:
             parser.error(f"--{name.replace('_', '-')} must be > 0, got {value}")
-    if args.out is not None and len(args.mixed_precision) > 1:
-        parser.error("--out keeps one run: give one --mixed-precision setting with it")
     results = {}
     for setting in args.mixed_precision:
+        # several settings keep their runs side by side: OUT/<setting>
+        out = args.out / setting if args.out is not None and len(args.mixed_precision) > 1 else args.out
         results[setting] = bench_train(args.data, args.preset, args.steps, args.workers, args.threads,
-                                       args.batch_size, args.low_level, args.set, args.out, setting)
+                                       args.batch_size, args.low_level, args.set, out, setting)
     sys.stderr.flush()
     for setting, rows in results.items():
         print_train_table(rows, args.preset, args.workers, args.threads, setting)

@@ -21,26 +21,23 @@ def demos(sweep_demos):
     return sweep_demos
 
 
-def test_train_table(demos, tmp_path, capsys):
-    rows = bench.main(["train", "--data", str(demos), "--preset", "cpu-tiny", "--steps", "2", "--workers", "0",
-                       "--batch-size", "2", "--threads", "1", "--out", str(tmp_path / "run")])["no"]
+def test_train_table_and_mixed_precision_settings_side_by_side(demos, tmp_path, capsys):
+    results = bench.main(["train", "--data", str(demos), "--preset", "cpu-tiny", "--steps", "2", "--workers", "0",
+                          "--batch-size", "2", "--threads", "1", "--mixed-precision", "no", "bf16",
+                          "--out", str(tmp_path / "run")])
     out = capsys.readouterr().out
+    assert list(results) == ["no", "bf16"] and all(len(rows) == len(STAGES) for rows in results.values())
+    assert "mixed precision no" in out and "mixed precision bf16" in out
+    assert re.search(r"bf16: align [\d.]+x, planner [\d.]+x, low-level [\d.]+x", out), out
+    rows = results["no"]
     assert [r["stage"] for r in rows] == list(STAGES)
     assert re.search(r"stage\s+batch\s+steps\s+step 1 s\s+s/step\s+samples/s\s+wait all\s+wait 2..N\s+target", out), out
     for r in rows:
         assert r["batch"] == 2 and r["steps"] == 2 and r["first_step_s"] > 0 and r["s_per_step"] > 0
         assert r["samples_per_s"] > 0 and 0 <= r["data_wait"] <= 1 and 0 <= r["data_wait_steady"] <= 1
         assert re.search(rf"^{re.escape(r['stage'])}\s+2\s+2\s", out, re.M), out
-    assert (tmp_path / "run" / "metrics.jsonl").exists()  # --out keeps the run
-
-
-def test_train_compares_mixed_precision_settings(demos, capsys):
-    results = bench.main(["train", "--data", str(demos), "--preset", "cpu-tiny", "--steps", "2", "--workers", "0",
-                          "--batch-size", "2", "--mixed-precision", "no", "bf16"])
-    out = capsys.readouterr().out
-    assert list(results) == ["no", "bf16"] and all(len(rows) == len(STAGES) for rows in results.values())
-    assert "mixed precision no" in out and "mixed precision bf16" in out
-    assert re.search(r"bf16: align [\d.]+x, planner [\d.]+x, low-level [\d.]+x", out), out
+    # --out keeps each setting's run
+    assert all((tmp_path / "run" / setting / "metrics.jsonl").exists() for setting in ("no", "bf16"))
 
 
 def test_train_rejects_nonpositive_steps(demos, capsys):
