@@ -409,14 +409,7 @@ class PrimitiveExecutor:
 
         attempts, reasons = 0, []
         for offset in GRASP_YAW_OFFSETS:
-            # A parallel gripper grasps the same at yaw and yaw + pi; the place yaw follows the
-            # pick yaw, flipped by pi only for objects that look the same turned by pi.
-            candidates = []
-            for yaw_pick in (wrap_angle(yaw0 + offset), wrap_angle(yaw0 + offset + np.pi)):
-                candidates.append((yaw_pick, wrap_angle(yaw_pick + delta)))
-                if symmetric_pi:
-                    candidates.append((yaw_pick, wrap_angle(yaw_pick + delta + np.pi)))
-            chosen = self._best_yaws(candidates, waypoints)
+            chosen = self._best_yaws(grasp_yaw_candidates(yaw0 + offset, delta, symmetric_pi), waypoints)
             if chosen is None:
                 reasons.append(f"yaw offset {offset:+.2f}: no IK solution")
                 continue
@@ -489,6 +482,18 @@ class PrimitiveExecutor:
 
 
 FINGER_HALF_WIDTH = 0.009  # half the width of a Panda finger pad
+
+
+def grasp_yaw_candidates(yaw_pick: float, delta: float, symmetric_pi: bool) -> list[tuple[float, float]]:
+    """(pick yaw, place yaw) pairs for a grasp at `yaw_pick` that turns the object by `delta`: a
+    parallel gripper grasps the same at yaw and yaw + pi; the place yaw follows the pick yaw,
+    flipped by pi only for objects that look the same turned by pi."""
+    out = []
+    for pick in (wrap_angle(yaw_pick), wrap_angle(yaw_pick + np.pi)):
+        out.append((pick, wrap_angle(pick + delta)))
+        if symmetric_pi:
+            out.append((pick, wrap_angle(pick + delta + np.pi)))
+    return out
 
 
 def _axis(yaw: float) -> np.ndarray:

@@ -336,12 +336,8 @@ class RearrangeOracle:
         # as the primitive: the first grasp yaw offset whose waypoints chain by IK is the one it moves by
         symmetric_pi = P._looks_same_turned_by_pi(self.env, actor)
         for offset in P.GRASP_YAW_OFFSETS:
-            candidates = []
-            for yaw_pick in (P.wrap_angle(yaw0 + offset), P.wrap_angle(yaw0 + offset + np.pi)):
-                candidates.append((yaw_pick, P.wrap_angle(yaw_pick + delta)))
-                if symmetric_pi:
-                    candidates.append((yaw_pick, P.wrap_angle(yaw_pick + delta + np.pi)))
-            chosen = ex._best_yaws(candidates, lambda a, b: [(xyz, yaw) for xyz, yaw, _ in waypoints(a, b)])
+            chosen = ex._best_yaws(P.grasp_yaw_candidates(yaw0 + offset, delta, symmetric_pi),
+                                   lambda a, b: [(xyz, yaw) for xyz, yaw, _ in waypoints(a, b)])
             if chosen is not None:
                 break
         else:
