@@ -251,10 +251,13 @@ class AlignmentModel(nn.Module):
                 "batch": 2 * b, **{f"grounding_{k}": v for k, v in grounding_info.items()}}
         return loss, info
 
-    def grounding_loss(self, batch: dict, t: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+    def grounding_loss(self, batch: dict, t: dict[str, torch.Tensor], teacher_forced: bool = True
+                       ) -> tuple[torch.Tensor, dict[str, float]]:
         """The grounding module's loss on both streams of the step: (x_{i-1}, i-1 subgoals drawn)
         -> what moves from x_{i-1} to x_i, not done; (x_i, i drawn) -> what moves from x_i to
-        x_{i+1}, done at the last step (no map target there)."""
+        x_{i+1}, done at the last step (no map target there). `teacher_forced`: a destination
+        conditioned on the source (`grounding.destination_from_source`) reads the demonstrated
+        source (training), else the predicted one (as at test time)."""
         g = self.grounding
         if "objects" not in batch:
             raise KeyError("the grounding module's targets need the batch's 'objects' (the dataset's object table "
@@ -267,7 +270,8 @@ class AlignmentModel(nn.Module):
             objects, g.cfg.min_changed_pixels)
         valid &= torch.cat([torch.ones_like(t["is_last"]), ~t["is_last"]])
         subgoals = torch.cat([t["step"] - 1, t["step"]])
-        out = g(t["x0"], torch.cat([t["x_prev"], t["x_cur"]]), subgoals, slots)
+        hint = source & valid[:, None, None] if teacher_forced else None
+        out = g(t["x0"], torch.cat([t["x_prev"], t["x_cur"]]), subgoals, slots, source_hint=hint)
         return g.loss(out, source, destination, valid, torch.cat([torch.zeros_like(t["is_last"]), t["is_last"]]))
 
     def save_pretrained(self, path: str | os.PathLike) -> Path:

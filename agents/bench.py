@@ -168,7 +168,7 @@ def bench_grounding(run: Path, data: list[str], samples: int | None, threads: in
         counted = 0
         with torch.no_grad():
             for batch in DataLoader(Subset(dataset, range(n)), batch_size=16, collate_fn=collate):
-                _, info = policy.alignment.grounding_loss(batch, {k: batch[k] for k in keys})
+                _, info = policy.alignment.grounding_loss(batch, {k: batch[k] for k in keys}, teacher_forced=False)
                 size = len(batch["index"])
                 for key, value in info.items():
                     sums[key] = sums.get(key, 0.0) + value * size

@@ -427,7 +427,11 @@ class GroundingConfig(ConfigBase):
     (`inference.done_from="grounding"`). `feature_channels`: the template-matching features'
     U-Net; `channels`: the maps' U-Net; `max_assets`: prompt images read (in reading order);
     `max_steps`: subgoal counts told apart (more are clipped); `text_buckets`: hashed word
-    buckets of the prompt's bag of words. Measured: docs/results.md#grounding-maps."""
+    buckets of the prompt's bag of words. `destination_from_source`: the destination map also
+    reads where the source object's own features appear in the prompt's scene images and in x_0
+    (the source's mean feature under its map, cosine-matched; Transporter's place conditioned on
+    the pick), teacher-forced with the demonstrated source in training. Measured:
+    docs/results.md#grounding-maps."""
 
     part: ClassVar[str] = "grounding"
     enabled: bool = False
@@ -442,6 +446,7 @@ class GroundingConfig(ConfigBase):
     map_loss_weight: float = 1.0
     done_loss_weight: float = 1.0
     min_changed_pixels: int = 2
+    destination_from_source: bool = False
 
     def validate(self):
         self._positive("image_size", "context_dim", "max_assets", "max_steps", "text_buckets", "min_changed_pixels")

@@ -20,7 +20,11 @@ densely, where fully convolutional networks learn it from a few hundred samples:
    and once for the destination (e.g. "the slot of container k" at step k).
 3. **Maps.** A U-Net over [x_0, x, x - x_0, the priors, the two pointed priors, the context
    broadcast over the pixels] gives the source and destination logits over the pixels and, from
-   its pooled features and the context, whether the chain is done.
+   its pooled features and the context, whether the chain is done. With
+   `destination_from_source` the destination also reads where the source object appears in
+   the prompt's scene images and in x_0: the mean feature of x under the source map, matched
+   against their pixels (Transporter's place conditioned on the pick; in training the
+   demonstrated source stands in for the predicted one).
 
 Trained in the alignment stage (`AlignmentModel.forward`) by cross-entropy against the
 segmentation of the objects that moved between consecutive keyframes (`grounding_targets`);
@@ -156,6 +160,10 @@ class GroundingNet(nn.Module):
         self.trunk = TopViewUNet(9 + 3 * a + 2 + CONTEXT_CHANNELS, cfg.channels)
         self.maps_out = nn.Conv2d(cfg.channels[0], 2, 1)
         self.done_out = mlp([2 * cfg.channels[0] + d, 2 * d, 1])
+        if cfg.destination_from_source:
+            # reads the trunk beside 3 maps: the source's match in the scene images and in x_0, the source map
+            self.destination_head = nn.Sequential(nn.Conv2d(cfg.channels[0] + 3, cfg.channels[0], 3, padding=1),
+                                                  nn.GELU(), nn.Conv2d(cfg.channels[0], 1, 1))
 
     def top(self, images: torch.Tensor) -> torch.Tensor:
         size = self.cfg.image_size
@@ -191,10 +199,11 @@ class GroundingNet(nn.Module):
             out[filled] = F.normalize((feats * m).sum((2, 3)) / m.sum((2, 3)).clamp_min(1.0), dim=1)
         return out.view(b, a, -1)
 
-    def priors(self, x0: torch.Tensor, x: torch.Tensor, slots: PromptSlots) -> torch.Tensor:
+    def priors(self, x0: torch.Tensor, x: torch.Tensor, slots: PromptSlots) -> tuple[torch.Tensor, ...]:
         """The 3 x max_assets prior maps (S B, 3A, H, W) of the images x (S B: S streams of the
         B samples of x0 and the prompts): each prompt image's similarity with x and with x_0,
-        then its own object mask where it is a scene image (0 for empty slots)."""
+        then its own object mask where it is a scene image (0 for empty slots); and the pixel
+        features of x and of x_0 (repeated over the streams) they were read from."""
         streams = x.shape[0] // x0.shape[0]
         feats = self.pixel_features(torch.cat([x, x0]))
         fx, fx0 = feats[:x.shape[0]], feats[x.shape[0]:].repeat(streams, 1, 1, 1)
@@ -203,18 +212,43 @@ class GroundingNet(nn.Module):
         sim_x = torch.einsum("bac,bchw->bahw", templates, fx) * scale
         sim_x0 = torch.einsum("bac,bchw->bahw", templates, fx0) * scale
         own = (slots.mask & slots.scene[:, :, None, None]).to(fx.dtype).repeat(streams, 1, 1, 1)
-        return torch.cat([sim_x, sim_x0, own], dim=1)
+        return torch.cat([sim_x, sim_x0, own], dim=1), fx, fx0
 
-    def forward(self, x0: torch.Tensor, x: torch.Tensor, subgoals: torch.Tensor, slots: PromptSlots) -> dict:
+    def source_matches(self, source: torch.Tensor, fx: torch.Tensor, fx0: torch.Tensor,
+                       slots: PromptSlots) -> torch.Tensor:
+        """`destination_from_source`: (S B, 2, H, W) where the object under the source
+        distribution `source` (S B, H, W, summing to 1) appears in the prompt's scene images (the
+        cosine similarity over their objects' pixels, 0 elsewhere and without a scene image) and
+        in x_0, from its mean feature in x."""
+        streams = source.shape[0] // slots.filled.shape[0]
+        scale = self.log_scale.exp()
+        feature = F.normalize(torch.einsum("bhw,bchw->bc", source, fx), dim=1)
+        in_x0 = torch.einsum("bc,bchw->bhw", feature, fx0) * scale
+        in_scenes = torch.zeros_like(in_x0)
+        scene = slots.scene & slots.filled
+        if scene.any():
+            b, a = scene.shape
+            scene_feats = fx.new_zeros(b, a, *fx.shape[1:])
+            scene_feats[scene] = self.pixel_features(slots.rgb[scene]).to(fx.dtype)
+            masks = (slots.mask & scene[:, :, None, None]).to(fx.dtype)
+            sims = torch.einsum("bc,bachw->bahw", feature, scene_feats.repeat(streams, 1, 1, 1, 1))
+            in_scenes = (sims * masks.repeat(streams, 1, 1, 1)).sum(1) * scale
+        return torch.stack([in_scenes, in_x0], dim=1)
+
+    def forward(self, x0: torch.Tensor, x: torch.Tensor, subgoals: torch.Tensor, slots: PromptSlots,
+                source_hint: torch.Tensor | None = None) -> dict:
         """x0 and the prompts (`slots`) for B samples; x and subgoals for S B (S streams of the
-        same samples, stream-major: x0 and the prompts are encoded once)."""
+        same samples, stream-major: x0 and the prompts are encoded once). `source_hint` (S B, H, W)
+        bool, the demonstrated source pixels: with `destination_from_source` the destination is
+        read from it where it has pixels (teacher forcing in training), else from the predicted
+        source map."""
         x0, x = self.top(x0), self.top(x)
         b = x0.shape[0]
         if slots.filled.shape[0] != b or x.shape[0] % b or subgoals.shape != (x.shape[0],):
             raise ValueError(f"batch sizes: x0 {b}, prompts {slots.filled.shape[0]}, x {x.shape[0]} and subgoals "
                              f"{tuple(subgoals.shape)} (a multiple of the x0 batch)")
         streams = x.shape[0] // b
-        priors = self.priors(x0, x, slots)
+        priors, fx, fx0 = self.priors(x0, x, slots)
         steps = subgoals.long().clamp(0, self.cfg.max_steps - 1).to(x.device)
         prompt = torch.cat([self.words(slots.words, slots.offsets), slots.filled.float(), slots.scene.float()], 1)
         context = self.context(torch.cat([prompt.repeat(streams, 1), self.steps(steps)], dim=1))
@@ -226,7 +260,19 @@ class GroundingNet(nn.Module):
                                       self.context_planes(context)[:, :, None, None].expand(-1, -1, h, w)], dim=1))
         maps = self.maps_out(trunk)
         pooled = torch.cat([trunk.mean((2, 3)), trunk.amax((2, 3)), context], dim=1)
-        return {"source": maps[:, 0], "destination": maps[:, 1], "done": self.done_out(pooled)[:, 0]}
+        out = {"source": maps[:, 0], "destination": maps[:, 1], "done": self.done_out(pooled)[:, 0]}
+        if self.cfg.destination_from_source:
+            source = maps[:, 0].flatten(1).softmax(1).view_as(maps[:, 0]).detach()
+            if source_hint is not None:
+                hint = source_hint.to(source.dtype)
+                given = hint.flatten(1).sum(1)
+                hint = hint / given.clamp_min(1.0)[:, None, None]
+                source = torch.where((given > 0)[:, None, None], hint, source)
+            peak = source / source.flatten(1).amax(1).clamp_min(1e-12)[:, None, None]
+            matches = self.source_matches(source, fx, fx0, slots)
+            out["destination"] = out["destination"] + self.destination_head(
+                torch.cat([trunk, matches, peak[:, None]], dim=1))[:, 0]
+        return out
 
     def loss(self, out: dict, source: torch.Tensor, destination: torch.Tensor, valid: torch.Tensor,
              done: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:

@@ -89,6 +89,49 @@ def test_grounding_losses_fall_and_its_maps_beat_chance_on_the_tiny_set(dataset)
     assert {"grounding_source_hit", "grounding_destination_chance", "grounding_done_acc"} <= set(align_info)
 
 
+def test_a_destination_from_the_source_finds_the_source_object_in_the_scene_image():
+    """`destination_from_source`: the source's own feature, matched against the prompt's scene
+    image, peaks where that scene shows the same object (not on another one), and the destination
+    head reads the demonstrated source when given it."""
+    torch.manual_seed(0)
+    cfg = CoTDiffusionConfig.from_preset("cpu-tiny").grounding.replace(
+        image_size=32, top_view_index=0, destination_from_source=True)
+    net = GroundingNet(cfg).eval()
+    # features that tell colours apart, as trained ones would: what is tested is the matching
+    pad = net.feature_out.out_channels - 3
+    net.pixel_features = lambda images: torch.nn.functional.normalize(torch.nn.functional.pad(
+        images.float() / 127.5 - 1.0, (0, 0, 0, 0, 0, pad)), dim=1)
+    x = torch.full((1, 1, 3, 32, 32), 90, dtype=torch.uint8)
+    x[0, 0, :, 4:9, 4:9] = torch.tensor([220, 30, 30], dtype=torch.uint8)[:, None, None]  # red block
+    x[0, 0, :, 20:25, 20:25] = torch.tensor([30, 30, 220], dtype=torch.uint8)[:, None, None]  # blue block
+    scene = torch.full((3, 32, 32), 90, dtype=torch.uint8)
+    scene[:, 4:9, 20:25] = torch.tensor([220, 30, 30], dtype=torch.uint8)[:, None, None]  # red goes top right
+    scene[:, 20:25, 4:9] = torch.tensor([30, 30, 220], dtype=torch.uint8)[:, None, None]  # blue bottom left
+    mask = torch.zeros(1, cfg.max_assets, 32, 32, dtype=torch.bool)
+    mask[0, 0] = (scene != 90).any(0)
+    rgb = torch.zeros(1, cfg.max_assets, 3, 32, 32, dtype=torch.uint8)
+    rgb[0, 0] = scene
+    flags = torch.zeros(1, cfg.max_assets, dtype=torch.bool)
+    flags[0, 0] = True
+    slots = prompt_slots([], cfg)
+    slots = type(slots)(rgb, mask, flags, flags.clone(), torch.tensor([1, 2]), torch.tensor([0]))
+    red = torch.zeros(1, 32, 32, dtype=torch.bool)
+    red[0, 4:9, 4:9] = True
+    with torch.no_grad():
+        _, fx, fx0 = net.priors(x[:, 0], x[:, 0], slots)
+        matches = net.source_matches(red.float() / red.sum(), fx, fx0, slots)
+        assert matches.shape == (1, 2, 32, 32)
+        in_scene = matches[0, 0].flatten().argmax()
+        assert 4 <= in_scene // 32 <= 8 and 20 <= in_scene % 32 <= 24  # on the red block of the scene
+        assert (matches[0, 0][~mask[0, 0]] == 0).all()  # nothing off the scene's objects
+        in_x0 = matches[0, 1].flatten().argmax()
+        assert 4 <= in_x0 // 32 <= 8 and 4 <= in_x0 % 32 <= 8
+        forced = net(x, x, torch.zeros(1), slots, source_hint=red)
+        free = net(x, x, torch.zeros(1), slots)
+        assert torch.equal(forced["source"], free["source"])
+        assert not torch.allclose(forced["destination"], free["destination"])
+
+
 def test_maps_are_distributions_scaled_to_a_peak_of_one_and_swap_for_backward_generation():
     out = {"source": torch.randn(3, 8, 8), "destination": torch.randn(3, 8, 8)}
     maps = planner_maps(out)
@@ -127,11 +170,18 @@ def test_the_grounding_benchmark_prints_held_out_hit_rates(dataset, tmp_path, ca
     from agents import bench
     from agents.policy import CoTDiffusionPolicy
 
-    CoTDiffusionPolicy(tiny(dataset)).save_pretrained(tmp_path / "policy")
+    policy = CoTDiffusionPolicy(tiny(dataset, **{"grounding.destination_from_source": True}))
+    policy.save_pretrained(tmp_path / "policy")
     results = bench.main(["grounding", "--run", str(tmp_path / "policy"), "--data", str(dataset.files[0].path)])
     (summary,) = results.values()
     assert summary["samples"] == len(dataset) and 0 <= summary["source_hit"] <= 1 and 0 < summary["source_chance"] < 1
     assert "PickInOrderThenRestore-v1" in capsys.readouterr().out
+    # the benchmark reads the destination from the predicted source, training from the demonstrated one
+    batch = collate([dataset[i] for i in range(4)])
+    with torch.no_grad():
+        forced = policy.alignment.grounding_loss(batch, {k: batch[k] for k in KEYS})[1]
+        free = policy.alignment.grounding_loss(batch, {k: batch[k] for k in KEYS}, teacher_forced=False)[1]
+    assert forced["source_loss"] == free["source_loss"] and forced["destination_loss"] != free["destination_loss"]
 
 
 @pytest.mark.parametrize("reached_only", [True, False])
