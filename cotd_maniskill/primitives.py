@@ -160,7 +160,12 @@ class MotionPlanner:
         straight line in joint space along which the TCP stays above that height."""
         start = self.qpos()
         dt = self.base_env.control_timestep / slowdown
-        result = self.planner.plan_screw(pose, start, time_step=dt, wrt_world=True)
+        try:
+            result = self.planner.plan_screw(pose, start, time_step=dt, wrt_world=True)
+        except RuntimeError as err:  # mplib's time parameterisation of a (near) zero-length screw
+            if "parameterize" not in str(err):
+                raise
+            result = {"status": str(err)}
         if result["status"] == "Success" and len(result["position"]):
             return self._land(result["position"], pose, start, dt)
         path = self._joint_line(start, pose, min_height) if min_height is not None else self._ik_line(start, pose)
@@ -304,7 +309,8 @@ class PrimitiveExecutor:
         px = self.base_env.scene.px
         if from_z is None:
             tops = [_world_aabb(a)[1][2] for a in self.base_env.scene_objects]
-            from_z = max(tops, default=0.0) + 0.01
+            # fixtures that are not scene objects (a desk's shelf) say how high they reach
+            from_z = max(tops + [getattr(self.base_env, "fixture_top", 0.0)], default=0.0) + 0.01
         origin = np.array([xy[0], xy[1], from_z], dtype=np.float32)
         down = np.array([0, 0, -1], dtype=np.float32)
         for _ in range(400):
@@ -440,6 +446,58 @@ class PrimitiveExecutor:
                                    extra={"yaw_pick": yaw_pick, "yaw_place": yaw_place})
         failure = Failure.GRASP_MISSED if attempts else Failure.UNREACHABLE
         raise PrimitiveFailed(failure, "; ".join(reasons), grasp_attempts=attempts)
+
+    def operate(self, handle, xy1) -> PrimitiveResult:
+        """Move an articulated part (a `Handle` the env reports at pose0, see `handle_at`):
+        "slide" grasps its knob and carries it along its joint axis towards xy1 (projected on
+        the axis, clipped to the travel); "press" pushes it straight down with closed fingers."""
+        fn = {"slide": self._slide, "press": self._press}.get(handle.kind)
+        if fn is None:
+            raise ValueError(f"unknown handle kind {handle.kind!r}; valid: slide, press")
+        return self.run(fn, handle, np.asarray(xy1, float))
+
+    def _slide(self, handle, xy1) -> PrimitiveResult:
+        if not self.has_gripper:
+            raise PrimitiveFailed(Failure.WRONG_END_EFFECTOR, "sliding a part needs robot_uids='panda'")
+        dq = float(np.clip(np.dot(xy1 - handle.xy, handle.axis), -handle.q, handle.travel - handle.q))
+        start, end, z = handle.xy, handle.xy + dq * handle.axis, handle.grasp_z
+        transit_z = max(TRANSIT_HEIGHT, z + 0.06)
+
+        def waypoints(yaw):
+            return [((*start, transit_z), yaw), ((*start, z), yaw), ((*end, z), yaw), ((*end, transit_z), yaw)]
+
+        chosen = self._best_yaws([(wrap_angle(handle.closing_yaw),), (wrap_angle(handle.closing_yaw + np.pi),)],
+                                 waypoints)
+        if chosen is None:
+            raise PrimitiveFailed(Failure.UNREACHABLE, f"no IK solution along the {handle.joint}'s stroke")
+        yaw = chosen[0]
+        self._set_gripper(GRIPPER_OPEN, steps=0)
+        self._move(top_down_pose((*start, transit_z), yaw), f"above the {handle.joint}'s knob", transit=True)
+        self._move(top_down_pose((*start, z), yaw), f"the {handle.joint}'s knob")
+        self._set_gripper(GRIPPER_CLOSED)
+        self._move(top_down_pose((*end, z), yaw), f"the {handle.joint}'s stroke", slowdown=PUSH_SLOWDOWN)
+        self._set_gripper(GRIPPER_OPEN)
+        self._move(top_down_pose((*end, transit_z), yaw), "retreat")
+        return PrimitiveResult(executed=True, picked=handle.joint, extra={"joint_change": dq})
+
+    def _press(self, handle, xy1) -> PrimitiveResult:
+        if not self.has_gripper:
+            raise PrimitiveFailed(Failure.WRONG_END_EFFECTOR, "pressing a part needs robot_uids='panda'")
+        xy, z = handle.xy, handle.grasp_z
+        transit_z = max(TRANSIT_HEIGHT, z + 0.06)
+        waypoints = lambda yaw: [((*xy, transit_z), yaw), ((*xy, z - handle.travel), yaw)]  # noqa: E731
+        chosen = self._best_yaws([(wrap_angle(handle.closing_yaw),), (wrap_angle(handle.closing_yaw + np.pi / 2),)],
+                                 waypoints)
+        if chosen is None:
+            raise PrimitiveFailed(Failure.UNREACHABLE, f"no IK solution above the {handle.joint}")
+        yaw = chosen[0]
+        self._set_gripper(GRIPPER_CLOSED, steps=0)
+        self._move(top_down_pose((*xy, transit_z), yaw), f"above the {handle.joint}", transit=True)
+        self._move(top_down_pose((*xy, z + 0.01), yaw), f"onto the {handle.joint}")
+        self._move(top_down_pose((*xy, z - handle.travel), yaw), f"the {handle.joint}'s press", slowdown=PUSH_SLOWDOWN)
+        self._move(top_down_pose((*xy, transit_z), yaw), "retreat")
+        self._set_gripper(GRIPPER_OPEN)
+        return PrimitiveResult(executed=True, picked=handle.joint)
 
     def _put_back(self, xy, grasp_z, transit_z, yaw):
         """After a failed carry, set the object down where it was picked (or drop it here)."""
@@ -616,18 +674,25 @@ class PrimitiveActionWrapper(gym.Wrapper):
         yaw1 = float(np.asarray(action["pose1_rotation"]).reshape(-1)[0])
         ex = self.executor
         ex.last_step = None
-        if ex.has_gripper:
+        # an env with articulated parts says which one lies at pose0 (`handle_at`): that one is operated
+        handle = getattr(self.env.unwrapped, "handle_at", lambda xy: None)(xy0) if ex.has_gripper else None
+        if handle is not None:
+            result = ex.operate(handle, xy1)
+        elif ex.has_gripper:
             result = ex.pick_place(xy0, yaw0, xy1, yaw1)
         else:
             result = ex.push(xy0, xy1)
         self.primitive_count += 1
-        if ex.last_step is None:  # nothing moved: report the current state
+        hook = getattr(self.env.unwrapped, "on_primitive", None)
+        if hook is not None:  # a task that keeps a budget per subtask counts it, and may fail on it
+            hook(result)
+        if ex.last_step is None or hook is not None:  # nothing moved, or the task's state changed since
             base = self.env.unwrapped
             info = base.get_info()
             obs = base.get_obs(info)
             reward = base.get_reward(obs=obs, action=None, info=info)
             terminated = info["success"] | info["fail"] if "fail" in info else info["success"]
-            truncated = torch.zeros_like(terminated)
+            truncated = torch.zeros_like(terminated) if ex.last_step is None else ex.last_step[3]
         else:
             obs, reward, terminated, truncated, info = ex.last_step
         info = dict(info)

@@ -134,6 +134,8 @@ def render_asset(
                 actor.set_pose(base.upright_pose(actor, (x, y), yaw))
             else:
                 set_visible(actor, False)
+        for fixture in getattr(base, "fixtures", []):  # furniture a task builds beside its objects
+            set_visible(fixture, False)
         zoom = (kind == "object" and len(placements) == 1  # (PromptAsset refuses other counts)
                 and base.prompt_assets == "zoomed")
         fovs = {v: base.scene.sensors[v].camera.fovy for v in views} if zoom else {}
@@ -148,6 +150,8 @@ def render_asset(
         for name, actor in actors.items():
             actor.set_pose(saved[name])
             set_visible(actor, True)
+        for fixture in getattr(base, "fixtures", []):
+            set_visible(fixture, True)
     seg_ids = {
         int(a.per_scene_id[0]): name for name, a in actors.items() if name in placements
     }

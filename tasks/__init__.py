@@ -8,7 +8,8 @@ import cotd_maniskill.tabletop_env  # noqa: F401  (registers the base world)
 from tasks.base import LongHorizonTask
 
 # One module per task; add a new task's module here and the test sweep picks it up.
-TASK_MODULES = ("rearrange_then_restore", "pick_in_order_then_restore", "sweep_without_exceeding")
+TASK_MODULES = ("rearrange_then_restore", "pick_in_order_then_restore", "sweep_without_exceeding",
+                "desk_instruction_chain")
 
 TASKS: dict[str, type[LongHorizonTask]] = {}
 for _module in TASK_MODULES:
@@ -22,6 +23,7 @@ TASK_ALIASES = {
     "rearrange": "RearrangeThenRestore-v1",
     "reasoning": "PickInOrderThenRestore-v1",
     "constraints": "SweepWithoutExceeding-v1",
+    "chains": "DeskInstructionChain-v1",
 }
 
 

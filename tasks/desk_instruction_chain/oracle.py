@@ -1,0 +1,167 @@
+"""The chain pack's oracle: one primitive per subtask, from privileged state.
+
+A part is moved by pointing pose0 at its knob (or the button's cap) and pose1 where the knob
+should end (the primitive wrapper slides or presses what `handle_at` reports there). A block is
+moved by `pick_place`: into a free slot of the open drawer or of the shelf, into the bowl, onto
+another block (turned to match it), to a free spot on the table, turned in place, along y, or
+back to its start pose. Grasps in the drawer close across the tray (along y), where the fingers
+have room between its walls.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Sequence
+
+import numpy as np
+
+from cotd_maniskill.assets.shapes import ALL_SHAPES
+from cotd_maniskill.primitives import primitive_action
+from tasks.desk_instruction_chain.scene import BLOCKS, BOWL, DOOR_TRAVEL, DRAWER_TRAVEL, SHELF, SWITCH_TRAVEL
+
+if TYPE_CHECKING:  # pragma: no cover
+    from tasks.desk_instruction_chain.env import DeskInstructionChainEnv
+
+#: Slots (offsets along y from the tray's centre) where blocks go in the drawer, and on the shelf.
+DRAWER_SLOTS = (-0.045, 0.045)
+SHELF_SLOTS = tuple(np.linspace(SHELF["y"][0] + 0.035, SHELF["y"][1] - 0.035, 4))
+SHELF_X = (SHELF["x"][0] + SHELF["x"][1]) / 2
+#: Where a block taken out of somewhere is put on the table (the blocks' start region).
+TABLE_REGION = (np.array([-0.28, -0.18]), np.array([-0.15, 0.18]))
+#: The turn of a `rotate_*` subtask, and the move of a `push_*`.
+TURN = np.deg2rad(30.0)
+PUSH = 0.09
+#: Free room kept between a placed block's centre and any other object's outline.
+ROOM = 0.012
+
+
+def free_spot(rng: np.random.RandomState, region: tuple[np.ndarray, np.ndarray],
+              placed: Sequence[tuple[np.ndarray, float]], radius: float, tries: int = 2000) -> np.ndarray:
+    """A random xy in `region` whose disc of `radius` keeps `ROOM` from every placed disc."""
+    low, high = region
+    for _ in range(tries):
+        xy = rng.uniform(low, high)
+        if all(np.linalg.norm(xy - p) >= radius + r + ROOM for p, r in placed):
+            return xy
+    raise RuntimeError(f"no free spot of radius {radius:.3f} in {region} among {len(placed)} objects")
+
+
+class DeskOracle:
+    """`next_action()`: the primitive that does the current subtask, None when the chain is over."""
+
+    def __init__(self, env: "DeskInstructionChainEnv"):
+        self.env = env
+        self.rng = np.random.RandomState(0)
+
+    def reset(self):
+        seed = int(self.env._episode_seed[0]) if self.env._episode_seed is not None else 0
+        self.rng = np.random.RandomState(seed % (2 ** 32))
+
+    # ------------------------------------------------------------------ helpers
+    def _handle(self, joint: str):
+        return next(h for h in self.env.desk.handles() if h.joint == joint)
+
+    def _slide_to(self, joint: str, q: float) -> dict:
+        h = self._handle(joint)
+        end = h.xy + (q - h.q) * h.axis
+        return primitive_action(h.xy, 0.0, end, 0.0)
+
+    def _occupied(self, skip: str) -> list[tuple[np.ndarray, float]]:
+        """Discs of everything on the table (blocks, the bowl) and of the blocks' start poses,
+        kept free for `put_back`."""
+        env = self.env
+        out = [(env.xy(BOWL), ALL_SHAPES["bowl"].radius)]
+        start = env.task_state["start_xyz"].cpu().numpy()
+        r = ALL_SHAPES["block"].radius
+        for i, b in enumerate(BLOCKS):
+            if b != skip:
+                out.append((env.xy(b), r))
+            out.append((start[i, :2], r))
+        return out
+
+    def _grasp_yaw(self, block: str, closing: float | None = None) -> float:
+        """The block's yaw turned by a quarter turn (its symmetry) to be nearest `closing`."""
+        yaw = self.env.yaw(block)
+        if closing is None:
+            return yaw
+        options = [yaw + k * np.pi / 2 for k in range(-2, 3)]
+        return float(min(options, key=lambda a: abs((a - closing + np.pi / 2) % np.pi - np.pi / 2)))
+
+    def _pick_place(self, block: str, xy1, turn: float = 0.0, closing: float | None = None) -> dict:
+        yaw0 = self._grasp_yaw(block, closing)
+        return primitive_action(self.env.xy(block), yaw0, np.asarray(xy1, float), yaw0 + turn)
+
+    # ------------------------------------------------------------------ the subtasks
+    def next_action(self) -> dict | None:
+        env = self.env
+        info = env.evaluate_quietly()
+        subtask = env.current_subtask
+        if subtask is None or bool(info["fail"][0]):
+            return None
+        kind, b, o = subtask.kind, subtask.block, subtask.other
+        if kind in ("open_drawer", "close_drawer"):
+            return self._slide_to("drawer", DRAWER_TRAVEL if kind == "open_drawer" else 0.0)
+        if kind in ("move_door_left", "move_door_right"):
+            return self._slide_to("door", DOOR_TRAVEL if kind == "move_door_left" else 0.0)
+        if kind in ("turn_on_light", "turn_off_light"):
+            return self._slide_to("switch", SWITCH_TRAVEL if kind == "turn_on_light" else 0.0)
+        if kind in ("turn_on_led", "turn_off_led"):
+            h = self._handle("button")
+            return primitive_action(h.xy, 0.0, h.xy, 0.0)
+        in_drawer = env.place_of(b) == "drawer"
+        closing = np.pi / 2 if in_drawer or kind == "put_in_drawer" else None
+        if kind == "put_in_drawer":
+            return self._pick_place(b, self._drawer_slot(b), closing=closing)
+        if kind == "put_on_shelf":
+            return self._pick_place(b, self._shelf_slot(b))
+        if kind == "put_in_bowl":
+            return self._pick_place(b, env.xy(BOWL))
+        if kind == "stack_block":
+            turn = (env.yaw(o) - env.yaw(b) + np.pi / 4) % (np.pi / 2) - np.pi / 4
+            return self._pick_place(b, env.xy(o), turn=turn)
+        if kind in ("rotate_left", "rotate_right"):
+            return self._pick_place(b, env.xy(b), turn=TURN if kind == "rotate_left" else -TURN)
+        if kind in ("push_left", "push_right"):
+            return self._pick_place(b, self._pushed_to(b, 1 if kind == "push_left" else -1))
+        if kind == "put_back":
+            i = BLOCKS.index(b)
+            start_xy = env.task_state["start_xyz"][i, :2].cpu().numpy()
+            start_yaw = float(env.task_state["start_yaw"][i])
+            turn = (start_yaw - env.yaw(b) + np.pi / 4) % (np.pi / 2) - np.pi / 4
+            return self._pick_place(b, start_xy, turn=turn, closing=closing)
+        # take out of the drawer / off the shelf / out of the bowl, unstack: a free spot on the table
+        spot = free_spot(self.rng, TABLE_REGION, self._occupied(b), ALL_SHAPES["block"].radius)
+        return self._pick_place(b, spot, closing=closing)
+
+    def _drawer_slot(self, block: str) -> np.ndarray:
+        env = self.env
+        tray = env.tray_centre()
+        taken = [env.xy(b) for b in BLOCKS if b != block and env.place_of(b) == "drawer"]
+        for dy in DRAWER_SLOTS:
+            slot = tray + np.array([0.0, dy])
+            if all(np.linalg.norm(slot - t) > 0.05 for t in taken):
+                return slot
+        return tray
+
+    def _shelf_slot(self, block: str) -> np.ndarray:
+        env = self.env
+        taken = [env.xy(b) for b in BLOCKS if b != block and env.place_of(b) == "shelf"]
+        for y in SHELF_SLOTS:
+            slot = np.array([SHELF_X, y])
+            if all(np.linalg.norm(slot - t) > 0.05 for t in taken):
+                return slot
+        return np.array([SHELF_X, SHELF_SLOTS[0]])
+
+    def _pushed_to(self, block: str, sign: int) -> np.ndarray:
+        """The block moved by `PUSH` along y (a little more or less, or shifted in x, to land
+        on free table within the workspace)."""
+        env = self.env
+        xy = env.xy(block)
+        occupied = self._occupied(block)
+        r = ALL_SHAPES["block"].radius
+        for dy in (PUSH, PUSH + 0.02, PUSH - 0.02, PUSH + 0.04):
+            for dx in (0.0, 0.02, -0.02, 0.035, -0.035):
+                target = xy + np.array([dx, sign * dy])
+                inside = env.workspace.contains(target, margin=r + 0.005) and target[0] < TABLE_REGION[1][0] + 0.02
+                if inside and all(np.linalg.norm(target - p) >= rr + r + ROOM for p, rr in occupied):
+                    return target
+        return xy + np.array([0.0, sign * PUSH])
