@@ -67,9 +67,10 @@ def test_bad_level_and_size_are_refused(task_id):
         with pytest.raises(ValueError, match=rf"valid range is \[{lo}, {hi}\]"):
             make_task_env(task_id, size=bad)
     fits = cls.max_size_that_fits()
-    assert lo <= fits < hi  # so "does not fit" is an answer of its own
-    with pytest.raises(ValueError, match=f"maximum that fits is {fits}"):
-        make_task_env(task_id, size=fits + 1)
+    assert lo <= fits <= hi
+    if fits < hi:  # a size in range that does not fit is refused with an answer of its own
+        with pytest.raises(ValueError, match=f"maximum that fits is {fits}"):
+            make_task_env(task_id, size=fits + 1)
     with pytest.raises(ValueError, match="must be an integer"):
         make_task_env(task_id, size=2.5)
 
@@ -127,7 +128,7 @@ def test_oracle_solves_and_is_deterministic(task_env):
     assert again.actions == rollout.actions and again.keyframe_steps == rollout.keyframe_steps
     # a sub-prompt per keyframe, naming an object of the scene; none once the task is done
     base = env.unwrapped
-    names = [base.describe(n) for n in base.object_info]
+    names = [base.describe(n) for n in base.object_info] + list(getattr(base, "PART_NAMES", ()))
     assert len(rollout.subprompts) == rollout.num_keyframes and again.subprompts == rollout.subprompts
     assert all(any(n in text for n in names) for text in rollout.subprompts), rollout.subprompts
     assert base.subprompt() is None

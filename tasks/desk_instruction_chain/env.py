@@ -38,6 +38,7 @@ from tasks.desk_instruction_chain.subtasks import (
     KINDS,
     DeskState,
     Subtask,
+    chain_possible,
     check_kind,
     sample_chain,
 )
@@ -116,13 +117,34 @@ class DeskInstructionChainEnv(LongHorizonTask):
     #: The desk's shelf top: primitives cast their rays from above it.
     fixture_top = 0.13
 
-    def __init__(self, *args, **kwargs):
+    #: What instructions name beside the blocks (a sub-prompt names one of these or a block).
+    PART_NAMES = ("drawer", "door", "button", "led", "switch", "light")
+
+    def __init__(self, *args, chain: list[str] | None = None, **kwargs):
+        """`chain`: a fixed chain instead of a sampled one, as subtask names ("open_drawer",
+        "put_in_drawer(block_a)", ...; its length is the size); every episode starts from a
+        sampled state where the whole chain is possible."""
         self.oracle = DeskOracle(self)
         self.desk: Desk | None = None
+        self.fixed_chain = None if chain is None else [Subtask.parse(t, BLOCKS) for t in chain]
+        if self.fixed_chain == []:
+            raise ValueError("chain: give at least one subtask")
         super().__init__(*args, **kwargs)
+
+    def reset(self, seed=None, options: dict | None = None):
+        """`options={"chain": [...]}` plays that chain from this reset on (as the `chain`
+        argument); `options={"chain": None}` goes back to sampled chains."""
+        if options and "chain" in options:
+            chain = options["chain"]
+            self.fixed_chain = None if chain is None else [Subtask.parse(t, BLOCKS) for t in chain]
+            if self.fixed_chain == []:
+                raise ValueError("chain: give at least one subtask")
+        return super().reset(seed=seed, options=options)
 
     @property
     def chain_length(self) -> int:
+        if self.fixed_chain is not None:
+            return len(self.fixed_chain)
         return DEFAULT_CHAIN_LENGTH if self.size is None else self.size
 
     # ------------------------------------------------------------------ episode
@@ -140,7 +162,18 @@ class DeskInstructionChainEnv(LongHorizonTask):
             poses[b] = (float(xy[0]), float(xy[1]), float(rng.uniform(-np.pi / 4, np.pi / 4)))
         flags = {k: bool(rng.randint(2)) for k in ("drawer_open", "door_left", "led_on", "light_on")}
         start = DeskState(**flags, where=tuple((b, "table") for b in BLOCKS))
-        chain = sample_chain(rng, start, self.chain_length, self.level)
+        if self.fixed_chain is None:
+            chain = sample_chain(rng, start, self.chain_length, self.level)
+        else:  # a start state from which the given chain is possible
+            chain = self.fixed_chain
+            for _ in range(64):
+                if chain_possible(start, chain):
+                    break
+                flags = {k: bool(rng.randint(2)) for k in flags}
+                start = DeskState(**flags, where=start.where)
+            else:
+                raise ValueError(f"the chain {[str(t) for t in chain]} is not possible from any start state "
+                                 f"(blocks start on the table; see tasks.desk_instruction_chain.subtasks)")
         schemes = FURNITURE_SCHEMES["unseen" if self.level == "L2" else "seen"]
         scheme = schemes[rng.randint(len(schemes))]
         centre = tuple(float(v) for v in WORKSPACE.center)
@@ -178,17 +211,18 @@ class DeskInstructionChainEnv(LongHorizonTask):
             "subtask_primitives": torch.zeros(1, dtype=torch.int64, device=d),
             "fail_budget": torch.zeros(1, dtype=torch.bool, device=d),
             "fail_impossible": torch.zeros(1, dtype=torch.bool, device=d),
-            "start_xyz": torch.zeros(len(BLOCKS), 3, device=d),
-            "start_yaw": torch.zeros(len(BLOCKS), device=d),
-            "subtask_xyz": torch.zeros(len(BLOCKS), 3, device=d),
-            "subtask_yaw": torch.zeros(len(BLOCKS), device=d),
-            "subtask_parts": torch.zeros(len(PART_CODES), dtype=torch.int64, device=d),
-            "subtask_places": torch.zeros(len(BLOCKS), dtype=torch.int64, device=d),
-            "subtask_moved": torch.zeros(len(BLOCKS), dtype=torch.bool, device=d),
+            # (1, ...) like every state tensor: ManiSkill's flat state stacks them per env
+            "start_xyz": torch.zeros(1, 3 * len(BLOCKS), device=d),
+            "start_yaw": torch.zeros(1, len(BLOCKS), device=d),
+            "subtask_xyz": torch.zeros(1, 3 * len(BLOCKS), device=d),
+            "subtask_yaw": torch.zeros(1, len(BLOCKS), device=d),
+            "subtask_parts": torch.zeros(1, len(PART_CODES), dtype=torch.int64, device=d),
+            "subtask_places": torch.zeros(1, len(BLOCKS), dtype=torch.int64, device=d),
+            "subtask_moved": torch.zeros(1, len(BLOCKS), dtype=torch.bool, device=d),
         }
         xyz, yaw = self._block_poses()
-        self.task_state["start_xyz"][:] = xyz
-        self.task_state["start_yaw"][:] = yaw
+        self.task_state["start_xyz"][:] = xyz.reshape(1, -1)
+        self.task_state["start_yaw"][:] = yaw.reshape(1, -1)
         self._begin_subtask()
 
     def set_state_dict(self, state: dict, env_idx: torch.Tensor = None):
@@ -210,6 +244,11 @@ class DeskInstructionChainEnv(LongHorizonTask):
         snap = self.read()
         return (torch.tensor(np.stack([snap.xyz[b] for b in BLOCKS]), dtype=torch.float32, device=self.device),
                 torch.tensor([snap.yaw[b] for b in BLOCKS], dtype=torch.float32, device=self.device))
+
+    def blocks_xyz(self, when: str) -> np.ndarray:
+        """The blocks' positions (len(BLOCKS), 3) at the episode's ("start") or the current
+        subtask's ("subtask") start."""
+        return self.task_state[f"{when}_xyz"].view(len(BLOCKS), 3).cpu().numpy().astype(np.float64)
 
     def part_states(self, snap: "Snapshot | None" = None) -> dict[str, str]:
         """The parts: drawer open / closed / between, door left / right / between, LED and
@@ -254,7 +293,7 @@ class DeskInstructionChainEnv(LongHorizonTask):
         """The symbolic state of the scene (as the chain sampler reasons with it)."""
         snap = snap or self.read()
         parts = self.part_states(snap)
-        start = self.task_state["start_xyz"].cpu().numpy()
+        start = self.blocks_xyz("start")
         moved = frozenset(b for i, b in enumerate(BLOCKS)
                           if np.linalg.norm(snap.xyz[b][:2] - start[i, :2]) > POSITION_TOLERANCE)
         return DeskState(drawer_open=parts["drawer"] == "open", door_left=parts["door"] == "left",
@@ -288,13 +327,13 @@ class DeskInstructionChainEnv(LongHorizonTask):
         fail the chain if the subtask is impossible from here."""
         st = self.task_state
         xyz, yaw = self._block_poses()
-        st["subtask_xyz"][:] = xyz
-        st["subtask_yaw"][:] = yaw
+        st["subtask_xyz"][:] = xyz.reshape(1, -1)
+        st["subtask_yaw"][:] = yaw.reshape(1, -1)
         parts = self.part_states()
-        st["subtask_parts"][:] = torch.tensor([PART_CODES[k].index(parts[k]) for k in PART_CODES])
+        st["subtask_parts"][:] = torch.tensor([[PART_CODES[k].index(parts[k]) for k in PART_CODES]])
         state = self.desk_state()
-        st["subtask_places"][:] = torch.tensor([PLACE_CODES.index(state.place(b)) for b in BLOCKS])
-        st["subtask_moved"][:] = torch.tensor([b in state.moved for b in BLOCKS])
+        st["subtask_places"][:] = torch.tensor([[PLACE_CODES.index(state.place(b)) for b in BLOCKS]])
+        st["subtask_moved"][:] = torch.tensor([[b in state.moved for b in BLOCKS]])
         st["subtask_steps"][:] = 0
         st["subtask_primitives"][:] = 0
         subtask = self.current_subtask
@@ -303,11 +342,11 @@ class DeskInstructionChainEnv(LongHorizonTask):
 
     def subtask_start_state(self) -> DeskState:
         st = self.task_state
-        parts = {k: PART_CODES[k][int(v)] for k, v in zip(PART_CODES, st["subtask_parts"].tolist())}
+        parts = {k: PART_CODES[k][int(v)] for k, v in zip(PART_CODES, st["subtask_parts"][0].tolist())}
         return DeskState(drawer_open=parts["drawer"] == "open", door_left=parts["door"] == "left",
                          led_on=parts["led"] == "on", light_on=parts["light"] == "on",
-                         where=tuple((b, PLACE_CODES[int(c)]) for b, c in zip(BLOCKS, st["subtask_places"].tolist())),
-                         moved=frozenset(b for b, m in zip(BLOCKS, st["subtask_moved"].tolist()) if m))
+                         where=tuple((b, PLACE_CODES[int(c)]) for b, c in zip(BLOCKS, st["subtask_places"][0].tolist())),
+                         moved=frozenset(b for b, m in zip(BLOCKS, st["subtask_moved"][0].tolist()) if m))
 
     def on_primitive(self, result) -> None:
         """Called by the primitive wrapper after each primitive: a subtask not done within its
@@ -328,7 +367,7 @@ class DeskInstructionChainEnv(LongHorizonTask):
         category = KINDS[kind].category
         before = self.subtask_start_state()
         expected = KINDS[kind].effect(before, subtask.block, subtask.other)
-        start_parts = {k: PART_CODES[k][int(v)] for k, v in zip(PART_CODES, st["subtask_parts"].tolist())}
+        start_parts = {k: PART_CODES[k][int(v)] for k, v in zip(PART_CODES, st["subtask_parts"][0].tolist())}
         # the parts: the one asked for at its end, the others as they were
         wanted = dict(start_parts)
         if category in ("drawer", "door", "led", "light"):
@@ -340,7 +379,7 @@ class DeskInstructionChainEnv(LongHorizonTask):
         for part, value in wanted.items():
             if parts[part] != value:
                 return False, f"the {part} is {parts[part]}, not {value}"
-        start = st["subtask_xyz"].cpu().numpy()
+        start = self.blocks_xyz("subtask")
         b = subtask.block
         if b is not None:
             i = BLOCKS.index(b)
@@ -349,7 +388,7 @@ class DeskInstructionChainEnv(LongHorizonTask):
                 return False, f"{b} is at {place}, not {expected.place(b)}"
             delta = snap.xyz[b][:2] - start[i, :2]
             if kind in ("rotate_left", "rotate_right"):
-                turn = wrap_angle_quarter(snap.yaw[b] - float(st["subtask_yaw"][i]))
+                turn = wrap_angle_quarter(snap.yaw[b] - float(st["subtask_yaw"][0, i]))
                 sign = 1 if kind == "rotate_left" else -1
                 if np.linalg.norm(delta) > POSITION_TOLERANCE or sign * turn < MIN_TURN:
                     return False, f"{b} turned by {np.rad2deg(turn):.0f} degrees"
@@ -358,7 +397,7 @@ class DeskInstructionChainEnv(LongHorizonTask):
                 if sign * delta[1] < MIN_PUSH or abs(delta[0]) > 0.04:
                     return False, f"{b} moved by {np.round(delta, 3).tolist()}"
             if kind == "put_back" and \
-                    np.linalg.norm(snap.xyz[b][:2] - st["start_xyz"][i, :2].cpu().numpy()) > POSITION_TOLERANCE:
+                    np.linalg.norm(snap.xyz[b][:2] - self.blocks_xyz("start")[i, :2]) > POSITION_TOLERANCE:
                 return False, f"{b} is not back at its start"
         # the other blocks where they were (those in the drawer move with it, those on the block with it)
         for j, other in enumerate(BLOCKS):

@@ -70,7 +70,7 @@ class DeskOracle:
         kept free for `put_back`."""
         env = self.env
         out = [(env.xy(BOWL), ALL_SHAPES["bowl"].radius)]
-        start = env.task_state["start_xyz"].cpu().numpy()
+        start = env.blocks_xyz("start")
         r = ALL_SHAPES["block"].radius
         for i, b in enumerate(BLOCKS):
             if b != skip:
@@ -124,8 +124,8 @@ class DeskOracle:
             return self._pick_place(b, self._pushed_to(b, 1 if kind == "push_left" else -1))
         if kind == "put_back":
             i = BLOCKS.index(b)
-            start_xy = env.task_state["start_xyz"][i, :2].cpu().numpy()
-            start_yaw = float(env.task_state["start_yaw"][i])
+            start_xy = env.blocks_xyz("start")[i, :2]
+            start_yaw = float(env.task_state["start_yaw"][0, i])
             turn = (start_yaw - env.yaw(b) + np.pi / 4) % (np.pi / 2) - np.pi / 4
             return self._pick_place(b, start_xy, turn=turn, closing=closing)
         # take out of the drawer / off the shelf / out of the bowl, unstack: a free spot on the table

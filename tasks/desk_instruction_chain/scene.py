@@ -100,6 +100,7 @@ class Desk:
         c = self.colours
         friction = physx.PhysxMaterial(1.0, 0.9, 0.0)
         ab = self.scene.create_articulation_builder()
+        ab.initial_pose = sapien.Pose()  # the desk's frame is the world's
         root = ab.create_link_builder(parent=None)
         root.set_name("desk_body")
         (x0, x1), (y0, y1), (z0, z1) = SHELF["x"], SHELF["y"], SHELF["z"]

@@ -65,6 +65,20 @@ class Subtask:
         args = ",".join(a for a in (self.block, self.other) if a)
         return f"{self.kind}({args})" if args else self.kind
 
+    @classmethod
+    def parse(cls, text: str, blocks: tuple[str, ...]) -> "Subtask":
+        """ "open_drawer", "put_in_drawer(block_a)", "stack_block(block_a,block_b)" (as `str`
+        writes them); unknown kinds and blocks, or a wrong number of blocks, list the valid ones."""
+        name, _, rest = str(text).strip().partition("(")
+        args = [a.strip() for a in rest.rstrip(")").split(",") if a.strip()] if rest else []
+        kind = check_kind(name)
+        if len(args) != kind.arity:
+            raise ValueError(f"subtask {text!r}: {name} names {kind.arity} block(s), got {len(args)}")
+        unknown = [a for a in args if a not in blocks]
+        if unknown:
+            raise ValueError(f"subtask {text!r}: unknown blocks {unknown}; valid blocks: {list(blocks)}")
+        return cls(name, *args)
+
 
 @dataclass(frozen=True)
 class SubtaskKind:
@@ -166,6 +180,15 @@ def held_out_pair(first: str, second: str) -> bool:
     return zlib.crc32(f"{first}>{second}".encode()) % 6 == 0
 
 
+def chain_possible(state: DeskState, chain: list[Subtask]) -> bool:
+    """Whether each subtask of `chain` is possible in the state the previous ones leave."""
+    for t in chain:
+        if not KINDS[t.kind].precondition(state, t.block, t.other):
+            return False
+        state = KINDS[t.kind].effect(state, t.block, t.other)
+    return True
+
+
 def sample_chain(rng: np.random.RandomState, state: DeskState, length: int, level: str,
                  tries: int = 200) -> list[Subtask]:
     """`length` subtasks from different categories, each possible in the state the previous
@@ -175,6 +198,8 @@ def sample_chain(rng: np.random.RandomState, state: DeskState, length: int, leve
         raise ValueError(f"chain length {length} is out of range: [1, {len(CATEGORIES)}] "
                          f"(the subtasks of a chain come from different categories)")
     l3 = level == "L3"
+    if l3 and length < 2:
+        raise ValueError("L3 chains hold a held-out pair of subtask kinds: a chain length of at least 2")
     for _ in range(tries):
         s, chain, used = state, [], set()
         for _ in range(length):
