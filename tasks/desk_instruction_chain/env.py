@@ -17,6 +17,7 @@ import torch
 from mani_skill.utils.registration import register_env
 
 from cotd_maniskill.assets.shapes import ALL_SHAPES
+from cotd_maniskill.prompt import MultimodalPrompt, render_asset
 from cotd_maniskill.tabletop_env import ObjectSpec
 from cotd_maniskill.workspace import WORKSPACE
 from tasks.base import POSITION_TOLERANCE, AssetSpec, Episode, LongHorizonTask, as_bool
@@ -43,8 +44,9 @@ from tasks.desk_instruction_chain.subtasks import (
     sample_chain,
 )
 
-#: Where blocks and the bowl start: the table in front of the desk, out of the open drawer's way.
-START_REGION = (np.array([-0.28, -0.17]), np.array([-0.15, 0.17]))
+#: Where blocks and the bowl start: the table in front of the desk, out of the open drawer's way
+#: (its knob reaches x = -0.125).
+START_REGION = (np.array([-0.28, -0.17]), np.array([-0.165, 0.17]))
 BOWL_REGION = (np.array([-0.23, -0.22]), np.array([-0.21, 0.22]))
 #: Joint readings that count as open / closed (metres of travel).
 OPEN_AT, CLOSED_AT = 0.08, 0.02
@@ -64,6 +66,7 @@ FURNITURE_SCHEMES = {
                ((0.25, 0.45, 0.45), (0.35, 0.60, 0.60), (0.60, 0.30, 0.40), (0.95, 0.85, 0.95), (0.55, 0.10, 0.60))],
 }
 DEFAULT_CHAIN_LENGTH = 5
+PROMPT_MODES = ("chain", "subtask")
 #: Codes of the parts' states and of the blocks' places in `task_state` (so the state
 #: round-trips through `get_state_dict` / `set_state_dict`).
 PART_CODES = {"drawer": ("closed", "between", "open"), "door": ("right", "between", "left"),
@@ -120,10 +123,16 @@ class DeskInstructionChainEnv(LongHorizonTask):
     #: What instructions name beside the blocks (a sub-prompt names one of these or a block).
     PART_NAMES = ("drawer", "door", "button", "led", "switch", "light")
 
-    def __init__(self, *args, chain: list[str] | None = None, **kwargs):
+    def __init__(self, *args, chain: list[str] | None = None, prompt_mode: str = "chain", **kwargs):
         """`chain`: a fixed chain instead of a sampled one, as subtask names ("open_drawer",
         "put_in_drawer(block_a)", ...; its length is the size); every episode starts from a
-        sampled state where the whole chain is possible."""
+        sampled state where the whole chain is possible. `prompt_mode`: "chain", the prompt is
+        the whole chain (VIMA-style: what demonstrations store), or "subtask", the prompt is the
+        current subtask's instruction alone (CALVIN's protocol, `eval.chains`)."""
+        if prompt_mode not in PROMPT_MODES:
+            raise ValueError(f"prompt_mode must be one of {list(PROMPT_MODES)}, got {prompt_mode!r}")
+        self.prompt_mode = prompt_mode
+        self._subtask_prompt: tuple[int, MultimodalPrompt] | None = None
         self.oracle = DeskOracle(self)
         self.desk: Desk | None = None
         self.fixed_chain = None if chain is None else [Subtask.parse(t, BLOCKS) for t in chain]
@@ -192,10 +201,25 @@ class DeskInstructionChainEnv(LongHorizonTask):
         self.fixtures = [self.desk.articulation, *self.desk.indicators.values()]
 
     @property
+    def prompt(self) -> MultimodalPrompt:
+        """The whole chain's prompt, or (`prompt_mode="subtask"`) the current subtask's
+        instruction with its blocks' images (the last subtask's once the chain is over)."""
+        if self.prompt_mode == "chain":
+            return super().prompt
+        position = min(self.position, len(self.chain) - 1)
+        if self._subtask_prompt is None or self._subtask_prompt[0] != position:
+            t = self.chain[position]
+            centre = tuple(float(v) for v in WORKSPACE.center)
+            assets = {b: render_asset(self, "object", {b: (*centre, 0.0)}) for b in (t.block, t.other) if b}
+            self._subtask_prompt = (position, MultimodalPrompt(chain_template([t]), assets=assets))
+        return self._subtask_prompt[1]
+
+    @property
     def chain(self) -> list[Subtask]:
         return [Subtask(*t) for t in self.episode.extra["chain"]]
 
     def _initialize_task(self):
+        self._subtask_prompt = None
         start = self.episode.extra["start"]
         self.desk.set_qpos({"drawer": DRAWER_TRAVEL if start["drawer_open"] else 0.0,
                             "door": DOOR_TRAVEL if start["door_left"] else 0.0, "button": 0.0,

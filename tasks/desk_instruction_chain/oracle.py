@@ -25,8 +25,9 @@ if TYPE_CHECKING:  # pragma: no cover
 DRAWER_SLOTS = (-0.045, 0.045)
 SHELF_SLOTS = tuple(np.linspace(SHELF["y"][0] + 0.035, SHELF["y"][1] - 0.035, 4))
 SHELF_X = (SHELF["x"][0] + SHELF["x"][1]) / 2
-#: Where a block taken out of somewhere is put on the table (the blocks' start region).
-TABLE_REGION = (np.array([-0.28, -0.18]), np.array([-0.15, 0.18]))
+#: Where a block taken out of somewhere is put on the table (the blocks' start region, out of
+#: the open drawer's way).
+TABLE_REGION = (np.array([-0.28, -0.18]), np.array([-0.165, 0.18]))
 #: The turn of a `rotate_*` subtask, and the move of a `push_*`.
 TURN = np.deg2rad(30.0)
 PUSH = 0.09
@@ -161,7 +162,7 @@ class DeskOracle:
         for dy in (PUSH, PUSH + 0.02, PUSH - 0.02, PUSH + 0.04):
             for dx in (0.0, 0.02, -0.02, 0.035, -0.035):
                 target = xy + np.array([dx, sign * dy])
-                inside = env.workspace.contains(target, margin=r + 0.005) and target[0] < TABLE_REGION[1][0] + 0.02
+                inside = env.workspace.contains(target, margin=r + 0.005) and target[0] <= TABLE_REGION[1][0]
                 if inside and all(np.linalg.norm(target - p) >= rr + r + ROOM for p, rr in occupied):
                     return target
         return xy + np.array([0.0, sign * PUSH])
