@@ -1,6 +1,7 @@
 """DeskInstructionChain-v1: the subtask library and chain sampler (symbolic, fast), every
 subtask's success check against scenes where it was and was not achieved, fixed chains, the
-parts' state round trip, and ManiSkill's replay of a chain episode. The contract every task
+parts' state round trip, and ManiSkill's replay of a chain episode (and its conversion to
+`pd_ee_delta_pose`). The contract every task
 keeps (oracle solves, determinism, levels) is swept in tests/test_tasks.py."""
 
 from __future__ import annotations
@@ -228,18 +229,21 @@ def test_parts_and_led_round_trip_through_the_state_dict(env):
     assert torch.equal(base.task_state["subtask_parts"], saved["task"]["subtask_parts"])
 
 
-def test_maniskill_replay_reproduces_a_chain_episode(tmp_path):
+def test_maniskill_replay_reproduces_a_chain_episode_and_converts_it_to_ee_control(tmp_path):
     out = tmp_path / "chains"
     gen_demos.main(["--out", str(out), "--obs-res", "32", "--task", "chains", "--num-episodes", "1", "--size", "2",
                     "--no-images"])
     (path,) = sorted(out.glob("*.h5"))
     meta = json.loads(path.with_suffix(".json").read_text())
     assert meta["episodes"] and meta["episodes"][0]["success"]
-    for extra in (["--use-env-states"], []):
+    # by the recorded pd_joint_pos actions, and converted to pd_ee_delta_pose (ManiSkill's own tool,
+    # which keeps only the conversions that still succeed)
+    for extra in ([], ["-c", "pd_ee_delta_pose", "--save-traj"]):
         proc = subprocess.run([sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path",
                                str(path), *extra], capture_output=True, text=True, cwd=REPO, timeout=300)
         assert proc.returncode == 0, proc.stderr[-2000:]
         assert "1/1=100.00%" in proc.stdout, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert list(out.glob("*pd_ee_delta_pose*.h5"))
 
 
 @pytest.mark.slow

@@ -153,16 +153,19 @@ class DeskOracle:
         return np.array([SHELF_X, SHELF_SLOTS[0]])
 
     def _pushed_to(self, block: str, sign: int) -> np.ndarray:
-        """The block moved by `PUSH` along y (a little more or less, or shifted in x, to land
-        on free table within the workspace)."""
+        """The block moved along y by about `PUSH` (by more, or shifted a little in x, where
+        something stands there), onto free table within the workspace; the nearest such spot to
+        the plain move."""
         env = self.env
         xy = env.xy(block)
         occupied = self._occupied(block)
         r = ALL_SHAPES["block"].radius
-        for dy in (PUSH, PUSH + 0.02, PUSH - 0.02, PUSH + 0.04):
-            for dx in (0.0, 0.02, -0.02, 0.035, -0.035):
-                target = xy + np.array([dx, sign * dy])
-                inside = env.workspace.contains(target, margin=r + 0.005) and target[0] <= TABLE_REGION[1][0]
-                if inside and all(np.linalg.norm(target - p) >= rr + r + ROOM for p, rr in occupied):
-                    return target
-        return xy + np.array([0.0, sign * PUSH])
+        plain = xy + np.array([0.0, sign * PUSH])
+        candidates = [xy + np.array([dx, sign * dy]) for dy in np.arange(0.075, 0.30, 0.005)
+                      for dx in np.arange(-0.035, 0.0351, 0.005)]
+        free = [c for c in candidates
+                if env.workspace.contains(c, margin=r + 0.005) and TABLE_REGION[0][0] <= c[0] <= TABLE_REGION[1][0]
+                and all(np.linalg.norm(c - q) >= rr + r + ROOM for q, rr in occupied)]
+        if not free:
+            raise RuntimeError(f"no free table to move {block} {'left' if sign > 0 else 'right'} to")
+        return min(free, key=lambda c: float(np.linalg.norm(c - plain)))
