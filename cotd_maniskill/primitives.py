@@ -456,21 +456,23 @@ class PrimitiveExecutor:
             raise ValueError(f"unknown handle kind {handle.kind!r}; valid: slide, press")
         return self.run(fn, handle, np.asarray(xy1, float))
 
-    def _slide(self, handle, xy1) -> PrimitiveResult:
+    def _handle_yaw(self, handle, turns, waypoints, what: str) -> float:
+        """The gripper yaw for a part: its closing yaw turned by one of `turns`, the one whose
+        waypoints chain with the most room to the joint limits."""
         if not self.has_gripper:
-            raise PrimitiveFailed(Failure.WRONG_END_EFFECTOR, "sliding a part needs robot_uids='panda'")
+            raise PrimitiveFailed(Failure.WRONG_END_EFFECTOR, f"moving the {handle.joint} needs robot_uids='panda'")
+        chosen = self._best_yaws([(wrap_angle(handle.closing_yaw + t),) for t in turns], waypoints)
+        if chosen is None:
+            raise PrimitiveFailed(Failure.UNREACHABLE, f"no IK solution {what}")
+        return chosen[0]
+
+    def _slide(self, handle, xy1) -> PrimitiveResult:
         dq = float(np.clip(np.dot(xy1 - handle.xy, handle.axis), -handle.q, handle.travel - handle.q))
         start, end, z = handle.xy, handle.xy + dq * handle.axis, handle.grasp_z
         transit_z = max(TRANSIT_HEIGHT, z + 0.06)
-
-        def waypoints(yaw):
-            return [((*start, transit_z), yaw), ((*start, z), yaw), ((*end, z), yaw), ((*end, transit_z), yaw)]
-
-        chosen = self._best_yaws([(wrap_angle(handle.closing_yaw),), (wrap_angle(handle.closing_yaw + np.pi),)],
-                                 waypoints)
-        if chosen is None:
-            raise PrimitiveFailed(Failure.UNREACHABLE, f"no IK solution along the {handle.joint}'s stroke")
-        yaw = chosen[0]
+        yaw = self._handle_yaw(handle, (0.0, np.pi), lambda a: [((*start, transit_z), a), ((*start, z), a),
+                                                                 ((*end, z), a), ((*end, transit_z), a)],
+                               f"along the {handle.joint}'s stroke")
         self._set_gripper(GRIPPER_OPEN, steps=0)
         self._move(top_down_pose((*start, transit_z), yaw), f"above the {handle.joint}'s knob", transit=True)
         self._move(top_down_pose((*start, z), yaw), f"the {handle.joint}'s knob")
@@ -481,17 +483,12 @@ class PrimitiveExecutor:
         return PrimitiveResult(executed=True, picked=handle.joint, extra={"joint_change": dq})
 
     def _press(self, handle, xy1) -> PrimitiveResult:
-        if not self.has_gripper:
-            raise PrimitiveFailed(Failure.WRONG_END_EFFECTOR, "pressing a part needs robot_uids='panda'")
         xy, z = handle.xy, handle.grasp_z
         transit_z = max(TRANSIT_HEIGHT, z + 0.06)
-        waypoints = lambda yaw: [((*xy, transit_z), yaw), ((*xy, z - handle.travel), yaw)]  # noqa: E731
-        chosen = self._best_yaws([(wrap_angle(handle.closing_yaw),), (wrap_angle(handle.closing_yaw + np.pi / 2),)],
-                                 waypoints)
-        if chosen is None:
-            raise PrimitiveFailed(Failure.UNREACHABLE, f"no IK solution above the {handle.joint}")
-        yaw = chosen[0]
-        self._set_gripper(GRIPPER_CLOSED, steps=0)
+        yaw = self._handle_yaw(handle, (0.0, np.pi / 2), lambda a: [((*xy, transit_z), a),
+                                                                     ((*xy, z - handle.travel), a)],
+                               f"above the {handle.joint}")
+        self._set_gripper(GRIPPER_CLOSED, steps=0)  # closed fingers press flat
         self._move(top_down_pose((*xy, transit_z), yaw), f"above the {handle.joint}", transit=True)
         self._move(top_down_pose((*xy, z + 0.01), yaw), f"onto the {handle.joint}")
         self._move(top_down_pose((*xy, z - handle.travel), yaw), f"the {handle.joint}'s press", slowdown=PUSH_SLOWDOWN)

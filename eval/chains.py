@@ -23,10 +23,8 @@ from __future__ import annotations
 
 import csv
 import json
-import multiprocessing as mp
 import time
 import traceback
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -42,7 +40,7 @@ from eval.cli_common import (
     success_stats,
 )
 from eval.policies import PolicySpec, image_spec, make_agent, prompt_assets_of
-from eval.runner import DEFAULT_EVAL_SEED, check_seeds, read_records
+from eval.runner import DEFAULT_EVAL_SEED, WORKER, check_seeds, close_worker, open_results, run_jobs
 
 TASK = "DeskInstructionChain-v1"
 DEFAULT_CHAINS = 1000
@@ -89,45 +87,24 @@ def run_chain(env, agent, spec: PolicySpec, level: str, seed: int) -> dict[str, 
     return rec
 
 
-_WORKER: dict[str, Any] = {}
-
-
-def _init_worker(threads: int):
-    import torch
-
-    torch.set_num_threads(threads)
-    _WORKER.clear()
-
-
 def _chain_job(spec: PolicySpec, setting: tuple, seed: int) -> dict[str, Any]:
     level, length, camera_size, prompt_assets = setting
     t0 = time.perf_counter()
     try:
-        if _WORKER.get("key") != (spec, setting):
-            _close_worker()
+        if WORKER.get("key") != (spec, setting):
+            close_worker()
 
             def make_env():
                 return make_chain_env(level, length, camera_size, prompt_assets)
 
-            _WORKER.update(key=(spec, setting), env=make_env(), agent=make_agent(spec, make_env))
-        return run_chain(_WORKER["env"], _WORKER["agent"], spec, level, seed)
+            WORKER.update(key=(spec, setting), env=make_env(), agent=make_agent(spec, make_env))
+        return run_chain(WORKER["env"], WORKER["agent"], spec, level, seed)
     except Exception as err:  # recorded, not fatal: the evaluation goes on with a fresh env
-        _close_worker()
+        close_worker()
         tb = traceback.format_exc().strip().splitlines()
         return {"policy": spec.label, "level": level, "length": length, "seed": int(seed), "chain": None,
                 "completed": 0, "failure": f"error: {type(err).__name__}: {err}", "primitives": None,
                 "seconds": time.perf_counter() - t0, "error": "\n".join(tb[-6:])}
-
-
-def _close_worker():
-    agent = _WORKER.get("agent")
-    for env in (_WORKER.get("env"), getattr(agent, "twin", None)):
-        if env is not None:
-            try:
-                env.close()
-            except Exception:  # closing a broken env must not hide the chain's own error
-                pass
-    _WORKER.clear()
 
 
 def run_chains(spec: PolicySpec, level: str, length: int, seeds: Sequence[int], *, out: Path | None = None,
@@ -139,7 +116,7 @@ def run_chains(spec: PolicySpec, level: str, length: int, seeds: Sequence[int], 
     key = (spec.label, level, int(length))
     done = {}
     if out is not None:
-        done = {int(r["seed"]): r for r in read_records(out) if (r["policy"], r["level"], r["length"]) == key}
+        done = {int(r["seed"]): r for r in open_results(out) if (r["policy"], r["level"], r["length"]) == key}
     records = {s: done[s] for s in seeds if s in done}
     todo = [s for s in seeds if s not in done]
     bar = tqdm(total=len(seeds), initial=len(records), desc=f"{spec.label} {level} length {length}", unit="chain",
@@ -153,17 +130,7 @@ def run_chains(spec: PolicySpec, level: str, length: int, seeds: Sequence[int], 
         bar.update(1)
 
     try:
-        if workers <= 1 or len(todo) <= 1:
-            try:
-                for s in todo:
-                    finish(_chain_job(spec, setting, s))
-            finally:
-                _close_worker()
-        else:
-            with ProcessPoolExecutor(min(workers, len(todo)), mp_context=mp.get_context("spawn"),
-                                     initializer=_init_worker, initargs=(1,)) as pool:
-                for fut in as_completed([pool.submit(_chain_job, spec, setting, s) for s in todo]):
-                    finish(fut.result())
+        run_jobs(_chain_job, [(spec, setting, s) for s in todo], workers, 1, finish)
     finally:
         bar.close()
     return [records[s] for s in seeds]

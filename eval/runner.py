@@ -157,14 +157,15 @@ def run_episode(env, agent, spec: PolicySpec, setting: EvalSetting, seed: int,
 
 
 # ---------------------------------------------------------------------------------- workers
-_WORKER: dict[str, Any] = {}
+WORKER: dict[str, Any] = {}
 
 
-def _init_worker(threads: int):
+def init_worker(threads: int):
+    """A spawned evaluation worker: `threads` torch threads, no env or agent yet."""
     import torch
 
     torch.set_num_threads(threads)
-    _WORKER.clear()
+    WORKER.clear()
 
 
 def _episode_job(spec: PolicySpec, setting: EvalSetting, seed: int) -> dict[str, Any]:
@@ -173,14 +174,14 @@ def _episode_job(spec: PolicySpec, setting: EvalSetting, seed: int) -> dict[str,
     key = (spec, setting)
     t0 = time.perf_counter()
     try:
-        if _WORKER.get("key") != key:
-            _close_worker()
+        if WORKER.get("key") != key:
+            close_worker()
             env = setting.make_env()
             gc.freeze()  # ManiSkill collects garbage at every reconfiguring reset: keep the long-lived objects out
-            _WORKER.update(key=key, env=env, agent=make_agent(spec, setting.make_env))
-        return run_episode(_WORKER["env"], _WORKER["agent"], spec, setting, seed)
+            WORKER.update(key=key, env=env, agent=make_agent(spec, setting.make_env))
+        return run_episode(WORKER["env"], WORKER["agent"], spec, setting, seed)
     except Exception as err:  # recorded, not fatal: the run goes on with a fresh env
-        _close_worker()
+        close_worker()
         tb = traceback.format_exc().strip().splitlines()
         return {"policy": spec.label, "task": setting.task, "level": setting.level, "size": setting.size,
                 "seed": int(seed), "success": False, "failure": f"error: {type(err).__name__}: {err}",
@@ -188,16 +189,16 @@ def _episode_job(spec: PolicySpec, setting: EvalSetting, seed: int) -> dict[str,
                 "seconds": time.perf_counter() - t0, "policy_s": None, "error": "\n".join(tb[-6:])}
 
 
-def _close_worker():
+def close_worker():
     """Close this process's env and the agent's twin env (if any)."""
-    agent = _WORKER.get("agent")
-    for env in (_WORKER.get("env"), getattr(agent, "twin", None)):
+    agent = WORKER.get("agent")
+    for env in (WORKER.get("env"), getattr(agent, "twin", None)):
         if env is not None:
             try:
                 env.close()
             except Exception:  # closing a broken env must not hide the episode's own error
                 pass
-    _WORKER.clear()
+    WORKER.clear()
 
 
 # ---------------------------------------------------------------------------------- many episodes
@@ -240,12 +241,7 @@ def run_episodes(spec: PolicySpec, task: str, level: str, size: int | None, seed
     setting = EvalSetting(task, level, size, int(camera_size or res or 64), prompt_assets_of(spec))
     done: dict[tuple, dict] = {}
     if out is not None:
-        out = Path(out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        done = {record_key(r): r for r in read_records(out)}
-        with open(out, "a") as f:  # a torn last line from a killed run ends here, not inside a new record
-            if out.stat().st_size and not out.read_bytes().endswith(b"\n"):
-                f.write("\n")
+        done = {record_key(r): r for r in open_results(out)}
     todo = [s for s in seeds if (spec.label, task, level, size, s) not in done]
     records = {s: done[(spec.label, task, level, size, s)] for s in seeds if s not in todo}
     bar = tqdm(total=len(seeds), initial=len(records), desc=f"{spec.label} {task} {level} size {size}",
@@ -260,27 +256,43 @@ def run_episodes(spec: PolicySpec, task: str, level: str, size: int | None, seed
         bar.set_postfix(success=sum(r["success"] for r in records.values()))
 
     try:
-        if workers <= 1 or len(todo) <= 1:
-            import torch
-
-            before = torch.get_num_threads()
-            torch.set_num_threads(threads)  # as in a worker: one thread is the fast setting on a busy CPU
-            try:
-                for s in todo:
-                    finish(_episode_job(spec, setting, s))
-            finally:
-                _close_worker()
-                torch.set_num_threads(before)
-        else:
-            ctx = mp.get_context("spawn")
-            with ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, initializer=_init_worker,
-                                     initargs=(threads,)) as pool:
-                futures = [pool.submit(_episode_job, spec, setting, s) for s in todo]
-                for fut in as_completed(futures):
-                    finish(fut.result())
+        run_jobs(_episode_job, [(spec, setting, s) for s in todo], workers, threads, finish)
     finally:
         bar.close()
     return [records[s] for s in seeds]
+
+
+def run_jobs(job: Callable, jobs: Sequence[tuple], workers: int, threads: int, finish: Callable[[Any], None]) -> None:
+    """`finish(job(*args))` for every args of `jobs`: in this process (one worker or one job), or
+    in `workers` spawned processes (`init_worker`), as they complete."""
+    if workers <= 1 or len(jobs) <= 1:
+        import torch
+
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)  # as in a worker: one thread is the fast setting on a busy CPU
+        try:
+            for args in jobs:
+                finish(job(*args))
+        finally:
+            close_worker()
+            torch.set_num_threads(before)
+        return
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"), initializer=init_worker,
+                             initargs=(threads,)) as pool:
+        for fut in as_completed([pool.submit(job, *args) for args in jobs]):
+            finish(fut.result())
+
+
+def open_results(out: str | Path) -> list[dict[str, Any]]:
+    """The records already in a results file `out` (made with its folder if new), which is left
+    ending in a newline: a torn last line from a killed run ends there, not inside a new record."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    records = read_records(out)
+    with open(out, "a") as f:
+        if out.stat().st_size and not out.read_bytes().endswith(b"\n"):
+            f.write("\n")
+    return records
 
 
 def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
