@@ -256,3 +256,10 @@ def test_every_subtask_oracle_solves_it_from_several_start_states(kind):
         _, _, _, _, info = env.step(base.oracle_action())
         assert bool(info["success"][0]), f"{t} seed {seed}: {base.subtask_done(t)[1]}"
     env.close()
+
+
+def test_the_oracle_stops_and_says_why_when_one_primitive_cannot_do_it(env):
+    env.reset(seed=2, options={"chain": ["push_right(block_a)"]})
+    base = env.unwrapped
+    base.set_object_pose(base.actor("block_a"), (-0.2, -0.265), 0.0)  # at the workspace's right edge
+    assert base.oracle_action() is None and "no free table to move block_a right" in base.oracle.stopped

@@ -35,6 +35,10 @@ PUSH = 0.09
 ROOM = 0.012
 
 
+class NoPlan(RuntimeError):
+    """The current subtask has no one-primitive plan from this scene (e.g. no free table there)."""
+
+
 def free_spot(rng: np.random.RandomState, region: tuple[np.ndarray, np.ndarray],
               placed: Sequence[tuple[np.ndarray, float]], radius: float, tries: int = 2000) -> np.ndarray:
     """A random xy in `region` whose disc of `radius` keeps `ROOM` from every placed disc."""
@@ -43,7 +47,7 @@ def free_spot(rng: np.random.RandomState, region: tuple[np.ndarray, np.ndarray],
         xy = rng.uniform(low, high)
         if all(np.linalg.norm(xy - p) >= radius + r + ROOM for p, r in placed):
             return xy
-    raise RuntimeError(f"no free spot of radius {radius:.3f} in {region} among {len(placed)} objects")
+    raise NoPlan(f"no free spot of radius {radius:.3f} in {np.round(region, 3).tolist()} among {len(placed)} objects")
 
 
 class DeskOracle:
@@ -52,8 +56,10 @@ class DeskOracle:
     def __init__(self, env: "DeskInstructionChainEnv"):
         self.env = env
         self.rng = np.random.RandomState(0)
+        self.stopped: str | None = None
 
     def reset(self):
+        self.stopped: str | None = None  # why the oracle gave up, if it did
         seed = int(self.env._episode_seed[0]) if self.env._episode_seed is not None else 0
         self.rng = np.random.RandomState(seed % (2 ** 32))
 
@@ -93,6 +99,13 @@ class DeskOracle:
 
     # ------------------------------------------------------------------ the subtasks
     def next_action(self) -> dict | None:
+        try:
+            return self._next_action()
+        except NoPlan as err:  # nothing one primitive can do: the oracle stops (and says why)
+            self.stopped = str(err)
+            return None
+
+    def _next_action(self) -> dict | None:
         env = self.env
         info = env.evaluate_quietly()
         subtask = env.current_subtask
@@ -167,5 +180,5 @@ class DeskOracle:
                 if env.workspace.contains(c, margin=r + 0.005) and TABLE_REGION[0][0] <= c[0] <= TABLE_REGION[1][0]
                 and all(np.linalg.norm(c - q) >= rr + r + ROOM for q, rr in occupied)]
         if not free:
-            raise RuntimeError(f"no free table to move {block} {'left' if sign > 0 else 'right'} to")
+            raise NoPlan(f"no free table to move {block} {'left' if sign > 0 else 'right'} to")
         return min(free, key=lambda c: float(np.linalg.norm(c - plain)))
