@@ -431,7 +431,7 @@ class GroundingConfig(ConfigBase):
     reads where the source object's own features appear in the prompt's scene images and in x_0
     (the source's mean feature under its map, cosine-matched; Transporter's place conditioned on
     the pick), teacher-forced with the demonstrated source in training. Measured:
-    docs/results.md#grounding-maps."""
+    docs/results.md#grounding-maps and #rearrange-the-destination-conditioned-on-the-source."""
 
     part: ClassVar[str] = "grounding"
     enabled: bool = False
