@@ -146,7 +146,7 @@ def achieve(base, t: Subtask):
         i = BLOCKS.index(t.block)
         base.set_object_pose(b, base.blocks_xyz("start")[i, :2], yaw)
     else:  # out of somewhere, onto the table
-        base.set_object_pose(b, (-0.16, -0.2 if xy[1] > 0 else 0.2), yaw)
+        base.set_object_pose(b, (-0.25, -0.2 if xy[1] > 0 else 0.2), yaw)
 
 
 #: Subtasks that need another one first (blocks start on the table), and what each test names.

@@ -21,7 +21,7 @@ from cotd_maniskill.prompt import MultimodalPrompt, render_asset
 from cotd_maniskill.tabletop_env import ObjectSpec
 from cotd_maniskill.workspace import WORKSPACE
 from tasks.base import POSITION_TOLERANCE, AssetSpec, Episode, LongHorizonTask, as_bool
-from tasks.desk_instruction_chain.oracle import DeskOracle, free_spot
+from tasks.desk_instruction_chain.oracle import DeskOracle, free_spot, quarter
 from tasks.desk_instruction_chain.scene import (
     BLOCKS,
     BOWL,
@@ -45,9 +45,11 @@ from tasks.desk_instruction_chain.subtasks import (
 )
 
 #: Where blocks and the bowl start: the table in front of the desk, out of the open drawer's way
-#: (its knob reaches x = -0.125).
-START_REGION = (np.array([-0.28, -0.17]), np.array([-0.165, 0.17]))
-BOWL_REGION = (np.array([-0.23, -0.22]), np.array([-0.21, 0.22]))
+#: (its knob reaches x = -0.125), and not at the workspace's near edge (where a turned place can
+#: lack a motion plan).
+START_REGION = (np.array([-0.265, -0.17]), np.array([-0.165, 0.17]))
+#: The bowl stands in front of the door's cabinet, so that the row of blocks has room to move along.
+BOWL_REGION = (np.array([-0.09, -0.21]), np.array([-0.075, -0.19]))
 #: Joint readings that count as open / closed (metres of travel).
 OPEN_AT, CLOSED_AT = 0.08, 0.02
 #: A block turned by a `rotate_*` subtask: at least this much, in the asked direction, and
@@ -93,7 +95,8 @@ class DeskInstructionChainEnv(LongHorizonTask):
 
     **Randomizations:**
     - the drawer open or closed, the door left or right, the LED and the light on or off
-    - the blocks' and the bowl's positions in front of the desk, the blocks' yaws
+    - the blocks' positions in a row in front of the desk and their yaws, the bowl's position in
+      front of the door's cabinet
     - the blocks' textures (the level's dragged textures), the bowl's (base textures), the
       furniture's colours (L2: schemes never seen in training)
     - the chain, from the start state (L3: it contains an ordered pair of subtask kinds that
@@ -412,7 +415,7 @@ class DeskInstructionChainEnv(LongHorizonTask):
                 return False, f"{b} is at {place}, not {expected.place(b)}"
             delta = snap.xyz[b][:2] - start[i, :2]
             if kind in ("rotate_left", "rotate_right"):
-                turn = wrap_angle_quarter(snap.yaw[b] - float(st["subtask_yaw"][0, i]))
+                turn = quarter(snap.yaw[b] - float(st["subtask_yaw"][0, i]))
                 sign = 1 if kind == "rotate_left" else -1
                 if np.linalg.norm(delta) > POSITION_TOLERANCE or sign * turn < MIN_TURN:
                     return False, f"{b} turned by {np.rad2deg(turn):.0f} degrees"
@@ -500,9 +503,6 @@ class Snapshot:
     led_on: bool
 
 
-def wrap_angle_quarter(a: float) -> float:
-    """An angle modulo the block's 90-degree symmetry, in [-45, 45) degrees."""
-    return float((a + np.pi / 4) % (np.pi / 2) - np.pi / 4)
 
 
 __all__ = ["BLOCKS", "BOWL", "DeskInstructionChainEnv", "chain_template"]

@@ -21,18 +21,24 @@ from tasks.desk_instruction_chain.scene import BLOCKS, BOWL, DOOR_TRAVEL, DRAWER
 if TYPE_CHECKING:  # pragma: no cover
     from tasks.desk_instruction_chain.env import DeskInstructionChainEnv
 
-#: Slots (offsets along y from the tray's centre) where blocks go in the drawer, and on the shelf.
-DRAWER_SLOTS = (-0.045, 0.045)
+#: Where a block goes in the drawer (its centre: the fingers, open across the tray, keep clear of
+#: its walls; the drawer holds one block), and the slots on the shelf.
+DRAWER_SLOTS = (0.0,)
 SHELF_SLOTS = tuple(np.linspace(SHELF["y"][0] + 0.035, SHELF["y"][1] - 0.035, 4))
 SHELF_X = (SHELF["x"][0] + SHELF["x"][1]) / 2
 #: Where a block taken out of somewhere is put on the table (the blocks' start region, out of
 #: the open drawer's way).
-TABLE_REGION = (np.array([-0.28, -0.18]), np.array([-0.165, 0.18]))
+TABLE_REGION = (np.array([-0.265, -0.18]), np.array([-0.165, 0.18]))
 #: The turn of a `rotate_*` subtask, and the move of a `push_*`.
 TURN = np.deg2rad(30.0)
 PUSH = 0.09
 #: Free room kept between a placed block's centre and any other object's outline.
 ROOM = 0.012
+
+
+def quarter(angle: float) -> float:
+    """An angle modulo a block's quarter-turn symmetry, in [-45, 45) degrees."""
+    return float((angle + np.pi / 4) % (np.pi / 2) - np.pi / 4)
 
 
 class NoPlan(RuntimeError):
@@ -73,16 +79,18 @@ class DeskOracle:
         return primitive_action(h.xy, 0.0, end, 0.0)
 
     def _occupied(self, skip: str) -> list[tuple[np.ndarray, float]]:
-        """Discs of everything on the table (blocks, the bowl) and of the blocks' start poses,
-        kept free for `put_back`."""
+        """Discs of everything on the table (blocks, the bowl), and of the start poses of the
+        blocks a later subtask puts back (kept free for them)."""
         env = self.env
         out = [(env.xy(BOWL), ALL_SHAPES["bowl"].radius)]
         start = env.blocks_xyz("start")
         r = ALL_SHAPES["block"].radius
+        put_back = {t.block for t in env.chain[env.position + 1:] if t.kind == "put_back"}
         for i, b in enumerate(BLOCKS):
             if b != skip:
                 out.append((env.xy(b), r))
-            out.append((start[i, :2], r))
+            if b in put_back:
+                out.append((start[i, :2], r))
         return out
 
     def _grasp_yaw(self, block: str, closing: float | None = None) -> float:
@@ -123,15 +131,14 @@ class DeskOracle:
             return primitive_action(h.xy, 0.0, h.xy, 0.0)
         in_drawer = env.place_of(b) == "drawer"
         closing = np.pi / 2 if in_drawer or kind == "put_in_drawer" else None
-        if kind == "put_in_drawer":
-            return self._pick_place(b, self._drawer_slot(b), closing=closing)
+        if kind == "put_in_drawer":  # square to the tray, so that a later grasp closes across it
+            return self._pick_place(b, self._drawer_slot(b), turn=-quarter(env.yaw(b)), closing=closing)
         if kind == "put_on_shelf":
             return self._pick_place(b, self._shelf_slot(b))
         if kind == "put_in_bowl":
             return self._pick_place(b, env.xy(BOWL))
         if kind == "stack_block":
-            turn = (env.yaw(o) - env.yaw(b) + np.pi / 4) % (np.pi / 2) - np.pi / 4
-            return self._pick_place(b, env.xy(o), turn=turn)
+            return self._pick_place(b, env.xy(o), turn=quarter(env.yaw(o) - env.yaw(b)))
         if kind in ("rotate_left", "rotate_right"):
             return self._pick_place(b, env.xy(b), turn=TURN if kind == "rotate_left" else -TURN)
         if kind in ("push_left", "push_right"):
@@ -140,8 +147,7 @@ class DeskOracle:
             i = BLOCKS.index(b)
             start_xy = env.blocks_xyz("start")[i, :2]
             start_yaw = float(env.task_state["start_yaw"][0, i])
-            turn = (start_yaw - env.yaw(b) + np.pi / 4) % (np.pi / 2) - np.pi / 4
-            return self._pick_place(b, start_xy, turn=turn, closing=closing)
+            return self._pick_place(b, start_xy, turn=quarter(start_yaw - env.yaw(b)), closing=closing)
         # take out of the drawer / off the shelf / out of the bowl, unstack: a free spot on the table
         spot = free_spot(self.rng, TABLE_REGION, self._occupied(b), ALL_SHAPES["block"].radius)
         return self._pick_place(b, spot, closing=closing)

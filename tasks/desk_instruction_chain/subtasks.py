@@ -115,8 +115,9 @@ _kind("turn_on_light", "light", "move the switch to turn on the light", 0, lambd
       _set(light_on=True))
 _kind("turn_off_light", "light", "move the switch to turn off the light", 0, lambda s, b, o: s.light_on,
       _set(light_on=False))
-_kind("put_in_drawer", "drawer_content", "put {block} in the drawer", 1,
-      lambda s, b, o: s.drawer_open and s.free_on_table(b), lambda s, b, o: s.with_place(b, "drawer"))
+_kind("put_in_drawer", "drawer_content", "put {block} in the drawer", 1,  # the drawer holds one block
+      lambda s, b, o: s.drawer_open and s.free_on_table(b) and not any(p == "drawer" for _, p in s.where),
+      lambda s, b, o: s.with_place(b, "drawer"))
 _kind("take_out_of_drawer", "drawer_content", "take {block} out of the drawer", 1,
       lambda s, b, o: s.drawer_open and s.place(b) == "drawer", lambda s, b, o: s.with_place(b, "table"))
 _kind("put_on_shelf", "shelf", "put {block} on the shelf", 1,
