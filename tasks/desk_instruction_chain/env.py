@@ -45,9 +45,9 @@ from tasks.desk_instruction_chain.subtasks import (
 )
 
 #: Where blocks and the bowl start: the table in front of the desk, out of the open drawer's way
-#: (its knob reaches x = -0.125), and not at the workspace's near edge (where a turned place can
+#: (its knob reaches x = -0.125; open fingers reach 4 cm beyond a block), and not at the workspace's near edge (where a turned place can
 #: lack a motion plan).
-START_REGION = (np.array([-0.265, -0.17]), np.array([-0.165, 0.17]))
+START_REGION = (np.array([-0.265, -0.17]), np.array([-0.185, 0.17]))
 #: The bowl stands in front of the door's cabinet, so that the row of blocks has room to move along.
 BOWL_REGION = (np.array([-0.09, -0.21]), np.array([-0.075, -0.19]))
 #: Joint readings that count as open / closed (metres of travel).

@@ -28,7 +28,7 @@ SHELF_SLOTS = tuple(np.linspace(SHELF["y"][0] + 0.035, SHELF["y"][1] - 0.035, 4)
 SHELF_X = (SHELF["x"][0] + SHELF["x"][1]) / 2
 #: Where a block taken out of somewhere is put on the table (the blocks' start region, out of
 #: the open drawer's way).
-TABLE_REGION = (np.array([-0.265, -0.18]), np.array([-0.165, 0.18]))
+TABLE_REGION = (np.array([-0.265, -0.18]), np.array([-0.185, 0.18]))
 #: The turn of a `rotate_*` subtask, and the move of a `push_*`.
 TURN = np.deg2rad(30.0)
 PUSH = 0.09
