@@ -18,7 +18,7 @@ import torch
 from cotd_maniskill import gen_demos
 from cotd_maniskill.assets.shapes import ALL_SHAPES
 from tasks.desk_instruction_chain.env import OPEN_AT
-from tasks.desk_instruction_chain.oracle import DRAWER_SLOTS, SHELF_SLOTS, SHELF_X
+from tasks.desk_instruction_chain.oracle import DRAWER_SLOTS, SHELF_SLOTS, SHELF_X, quarter
 from tasks.desk_instruction_chain.scene import (
     BLOCKS,
     BOWL,
@@ -130,8 +130,9 @@ def achieve(base, t: Subtask):
         return
     b = base.actor(t.block)
     xy, yaw = base.xy(t.block), base.yaw(t.block)
-    if t.kind == "put_in_drawer":
-        base.set_object_pose(b, base.tray_centre() + np.array([0.0, DRAWER_SLOTS[0]]), yaw, TRAY_FLOOR_Z + REST)
+    if t.kind == "put_in_drawer":  # squared to the tray, as the oracle puts it
+        base.set_object_pose(b, base.tray_centre() + np.array([0.0, DRAWER_SLOTS[0]]), yaw - quarter(yaw),
+                             TRAY_FLOOR_Z + REST)
     elif t.kind == "put_on_shelf":
         base.set_object_pose(b, (SHELF_X, SHELF_SLOTS[0]), yaw, SHELF["z"][1] + REST)
     elif t.kind == "put_in_bowl":
