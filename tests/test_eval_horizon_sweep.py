@@ -64,7 +64,7 @@ def test_errors_before_running(tmp_path):
         horizon_sweep.main(["--task", "reasoning", "--sizes", "1", "2", "9", *common])
     with pytest.raises(ValueError, match="does not fit the workspace; the maximum that fits is 6"):
         horizon_sweep.main(["--task", "reasoning", "--sizes", "1", "7", *common])
-    with pytest.raises(ValueError, match=r"unknown task 'nope'; valid tasks: \['PickInOrderThenRestore-v1'"):
+    with pytest.raises(ValueError, match=r"unknown task 'nope'; valid tasks: \[.*'PickInOrderThenRestore-v1'"):
         horizon_sweep.main(["--task", "nope", "--sizes", "1", *common])
     with pytest.raises(ValueError, match="unknown level"):
         horizon_sweep.main(["--task", "reasoning", "--level", "L7", "--sizes", "1", *common])
