@@ -40,7 +40,7 @@ from eval.cli_common import (
     success_stats,
 )
 from eval.policies import PolicySpec, image_spec, make_agent, prompt_assets_of
-from eval.runner import DEFAULT_EVAL_SEED, WORKER, check_seeds, close_worker, open_results, run_jobs
+from eval.runner import DEFAULT_EVAL_SEED, WORKER, append_result, check_seeds, close_worker, open_results, run_jobs
 
 TASK = "DeskInstructionChain-v1"
 DEFAULT_CHAINS = 1000
@@ -124,9 +124,7 @@ def run_chains(spec: PolicySpec, level: str, length: int, seeds: Sequence[int], 
 
     def finish(rec):
         records[rec["seed"]] = rec
-        if out is not None:
-            with open(out, "a") as f:
-                f.write(json.dumps(rec) + "\n")
+        append_result(out, rec)
         bar.update(1)
 
     try:

@@ -249,9 +249,7 @@ def run_episodes(spec: PolicySpec, task: str, level: str, size: int | None, seed
 
     def finish(rec):
         records[rec["seed"]] = rec
-        if out is not None:
-            with open(out, "a") as f:
-                f.write(json.dumps(rec) + "\n")
+        append_result(out, rec)
         bar.update(1)
         bar.set_postfix(success=sum(r["success"] for r in records.values()))
 
@@ -281,6 +279,13 @@ def run_jobs(job: Callable, jobs: Sequence[tuple], workers: int, threads: int, f
                              initargs=(threads,)) as pool:
         for fut in as_completed([pool.submit(job, *args) for args in jobs]):
             finish(fut.result())
+
+
+def append_result(out: str | Path | None, rec: dict[str, Any]) -> None:
+    """One record as a line of the results file `out` (nothing without one)."""
+    if out is not None:
+        with open(out, "a") as f:
+            f.write(json.dumps(rec) + "\n")
 
 
 def open_results(out: str | Path) -> list[dict[str, Any]]:

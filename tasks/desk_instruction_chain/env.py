@@ -119,7 +119,7 @@ class DeskInstructionChainEnv(LongHorizonTask):
     ROBOT = "panda"
     SIZE_NAME = "chain_length"
     SIZE_RANGE = (1, len(CATEGORIES))
-    PROMPT_TEMPLATE = "open the drawer, then put {block_a} in the drawer."
+    PROMPT_TEMPLATE = "Open the drawer, then put {block_a} in the drawer."  # an example: chains vary
     #: The desk's shelf top: primitives cast their rays from above it.
     fixture_top = 0.13
 
