@@ -459,10 +459,7 @@ class DeskInstructionChainEnv(LongHorizonTask):
                 self._begin_subtask()
             elif int(st["subtask_steps"][0]) > SUBTASK_CONTROL_STEPS:
                 st["fail_budget"][:] = True
-        fail = bool(st["fail_budget"][0] | st["fail_impossible"][0])
-        success = self.position >= len(self.chain) and not fail
-        return {"success": as_bool(success), "fail": as_bool(fail),
-                "chain_position": st["position"].clone(),
+        return {**self.evaluate_quietly(), "chain_position": st["position"].clone(),
                 "fail_budget": st["fail_budget"].clone(), "fail_impossible": st["fail_impossible"].clone()}
 
     @property
@@ -488,6 +485,7 @@ class DeskInstructionChainEnv(LongHorizonTask):
         return self.instruction_text(self.current_subtask)
 
     def evaluate_quietly(self) -> dict:
+        """success and fail as they stand, without checking the scene again."""
         st = self.task_state
         fail = bool(st["fail_budget"][0] | st["fail_impossible"][0])
         return {"success": as_bool(self.position >= len(self.chain) and not fail), "fail": as_bool(fail)}

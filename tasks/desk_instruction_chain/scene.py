@@ -51,7 +51,6 @@ LIGHT_XY = np.array([-0.002, 0.042])
 
 LED_COLOURS = {False: (0.25, 0.25, 0.25), True: (0.1, 0.95, 0.2)}
 LIGHT_COLOURS = {False: (0.3, 0.3, 0.3), True: (1.0, 0.85, 0.1)}
-JOINTS = ("drawer", "door", "button", "switch")
 #: The movable blocks' names (their prompt placeholders) and the container's.
 BLOCKS = ("block_a", "block_b", "block_c")
 BOWL = "bowl"
