@@ -413,18 +413,24 @@ class PrimitiveExecutor:
             return [((*p0, transit_z), yaw_pick), ((*p0, grasp_z), yaw_pick), ((*p0, transit_z), yaw_pick),
                     ((*p1, transit_z), yaw_place), ((*p1, place_z), yaw_place)]
 
-        attempts, reasons = 0, []
+        attempts, reasons, unplanned = 0, [], None
         for offset in GRASP_YAW_OFFSETS:
-            chosen = self._best_yaws(grasp_yaw_candidates(yaw0 + offset, delta, symmetric_pi), waypoints)
+            candidates = grasp_yaw_candidates(yaw0 + offset, delta, symmetric_pi)
+            chosen = self._best_yaws(candidates, waypoints)
             if chosen is None:
                 reasons.append(f"yaw offset {offset:+.2f}: no IK solution")
                 continue
             yaw_pick, yaw_place = chosen
             tcp0, tcp1 = tcp_xys(yaw_pick, yaw_place)
-            attempts += 1
             self._set_gripper(GRIPPER_OPEN, steps=0)
-            self._move(top_down_pose((*tcp0, transit_z), yaw_pick), "above the pick pose", transit=True)
-            self._move(top_down_pose((*tcp0, grasp_z), yaw_pick), "the grasp pose")
+            try:  # no way down at this yaw: the next one may have one (nothing is held yet)
+                self._move(top_down_pose((*tcp0, transit_z), yaw_pick), "above the pick pose", transit=True)
+                self._move(top_down_pose((*tcp0, grasp_z), yaw_pick), "the grasp pose")
+            except PrimitiveFailed as err:
+                reasons.append(f"yaw offset {offset:+.2f}: {err.detail}")
+                unplanned = unplanned or err
+                continue
+            attempts += 1
             self._set_gripper(GRIPPER_CLOSED)
             z_before = float(actor.pose.p[0, 2])
             self._move(top_down_pose((*tcp0, transit_z), yaw_pick), "lift")
@@ -433,17 +439,27 @@ class PrimitiveExecutor:
                 reasons.append(f"yaw offset {offset:+.2f}: grasp missed")
                 self._set_gripper(GRIPPER_OPEN)
                 continue
-            try:
-                self._move(top_down_pose((*tcp1, transit_z), yaw_place), "above the place pose", transit=True)
-                self._move(top_down_pose((*tcp1, place_z), yaw_place), "the place pose")
-            except PrimitiveFailed as err:
-                self._put_back(tcp0, grasp_z, transit_z, yaw_pick)
-                err.fields.update(grasp_attempts=attempts, picked=actor.name)
-                raise
+            # the place yaws this grasp allows (the chosen one first; by pi more for objects that
+            # look the same turned by pi), until one has a motion plan
+            place_yaws = [yaw_place] + [c[1] for c in candidates if c[0] == yaw_pick and c[1] != yaw_place]
+            for k, yaw_place in enumerate(place_yaws):
+                tcp1 = tcp_xys(yaw_pick, yaw_place)[1]
+                try:
+                    self._move(top_down_pose((*tcp1, transit_z), yaw_place), "above the place pose", transit=True)
+                    self._move(top_down_pose((*tcp1, place_z), yaw_place), "the place pose")
+                    break
+                except PrimitiveFailed as err:
+                    if k + 1 < len(place_yaws):
+                        continue
+                    self._put_back(tcp0, grasp_z, transit_z, yaw_pick)
+                    err.fields.update(grasp_attempts=attempts, picked=actor.name)
+                    raise
             self._set_gripper(GRIPPER_OPEN)
             self._move(top_down_pose((*tcp1, transit_z), yaw_place), "retreat")
             return PrimitiveResult(executed=True, grasp_attempts=attempts, picked=actor.name,
                                    extra={"yaw_pick": yaw_pick, "yaw_place": yaw_place})
+        if unplanned is not None and not attempts:  # no yaw had a way down to the grasp
+            raise PrimitiveFailed(Failure.PLANNING_FAILED, "; ".join(reasons), grasp_attempts=0)
         failure = Failure.GRASP_MISSED if attempts else Failure.UNREACHABLE
         raise PrimitiveFailed(failure, "; ".join(reasons), grasp_attempts=attempts)
 

@@ -13,7 +13,7 @@ import torch
 from cotd_maniskill.assets.shapes import ALL_SHAPES, CONTAINERS, SHAPES
 from cotd_maniskill.bench import random_target
 from cotd_maniskill.primitives import object_xy, object_yaw, primitive_action as action, push_stroke
-from cotd_maniskill.primitives import Failure, PrimitiveActionWrapper, wrap_angle
+from cotd_maniskill.primitives import Failure, PrimitiveActionWrapper, PrimitiveExecutor, PrimitiveFailed, wrap_angle
 from cotd_maniskill.tabletop_env import ObjectSpec
 from cotd_maniskill.workspace import WORKSPACE
 
@@ -151,6 +151,58 @@ def test_push_small_block_to_target(spatula_env):
         assert info["primitive"]["control_steps"] > 0
         errors.append(np.linalg.norm(object_xy(block) - target))
     assert max(errors) < 0.02, f"errors (cm): {np.round(np.array(errors) * 100, 2)}"
+
+
+def refuse_moves(monkeypatch, what: str, times: int) -> list:
+    """Make the executor's first `times` moves to `what` have no motion plan; returns the list
+    of the moves refused."""
+    real, refused = PrimitiveExecutor._move, []
+
+    def move(self, pose, to, *args, **kwargs):
+        if to == what and len(refused) < times:
+            refused.append(pose)
+            raise PrimitiveFailed(Failure.PLANNING_FAILED, f"no motion plan to {to}")
+        return real(self, pose, to, *args, **kwargs)
+
+    monkeypatch.setattr(PrimitiveExecutor, "_move", move)
+    return refused
+
+
+@pytest.mark.parametrize("what", ["the grasp pose", "the place pose"])
+def test_pick_place_tries_another_yaw_where_one_has_no_plan(block_env, monkeypatch, what):
+    block_env.reset(seed=5)
+    block = block_env.unwrapped.scene_objects[0]
+    xy0, yaw0 = object_xy(block), object_yaw(block)
+    target = xy0 + np.array([0.0, 0.08 if xy0[1] < 0 else -0.08])
+    refused = refuse_moves(monkeypatch, what, times=1)
+    _, _, _, _, info = block_env.step(action(xy0, yaw0, target, yaw0))
+    assert len(refused) == 1
+    assert info["primitive"]["executed"], info["primitive"]
+    assert np.linalg.norm(object_xy(block) - target) < 0.01
+    # the yaw that had no plan was not the one used
+    used = info["primitive"]["extra"]["yaw_pick" if what == "the grasp pose" else "yaw_place"]
+    refused_closing = _closing_yaw(refused[0])
+    assert abs(wrap_angle(used - refused_closing)) > 1e-3
+
+
+def _closing_yaw(pose: np.ndarray) -> float:
+    """The yaw of the fingers' closing axis of a top-down TCP pose [x, y, z, qw, qx, qy, qz]."""
+    from transforms3d.quaternions import quat2mat
+    axis = quat2mat(pose[3:7])[:, 1]
+    return float(np.arctan2(axis[1], axis[0]))
+
+
+def test_pick_place_without_any_way_down_is_a_planning_failure(block_env, monkeypatch):
+    block_env.reset(seed=5)
+    block = block_env.unwrapped.scene_objects[0]
+    xy0, yaw0 = object_xy(block), object_yaw(block)
+    before = block.pose.raw_pose[0].clone()
+    refused = refuse_moves(monkeypatch, "the grasp pose", times=100)
+    _, _, _, _, info = block_env.step(action(xy0, yaw0, xy0 + np.array([0.05, 0.0]), yaw0))
+    p = info["primitive"]
+    assert p["executed"] is False and p["failure"] == Failure.PLANNING_FAILED.value, p
+    assert p["grasp_attempts"] == 0 and len(refused) > 1 and p["detail"].count("yaw offset") == len(refused)
+    assert torch.allclose(block.pose.raw_pose[0], before, atol=1e-4)
 
 
 # --------------------------------------------------------------------------------------------- #

@@ -16,7 +16,7 @@ import numpy as np
 
 from cotd_maniskill.assets.shapes import ALL_SHAPES
 from cotd_maniskill.primitives import primitive_action
-from tasks.desk_instruction_chain.scene import BLOCKS, BOWL, DOOR_TRAVEL, DRAWER_TRAVEL, SHELF, SWITCH_TRAVEL
+from tasks.desk_instruction_chain.scene import BLOCKS, BOWL, CABINET, DOOR_TRAVEL, DRAWER_TRAVEL, SHELF, SWITCH_TRAVEL
 
 if TYPE_CHECKING:  # pragma: no cover
     from tasks.desk_instruction_chain.env import DeskInstructionChainEnv
@@ -34,6 +34,19 @@ TURN = np.deg2rad(30.0)
 PUSH = 0.09
 #: Free room kept between a placed block's centre and any other object's outline.
 ROOM = 0.012
+#: More room around tall things (the bowl, a stack of two blocks): the Panda hand reaches ~10 cm
+#: either side of its fingers along their opening axis, at about a stack's height, and its open
+#: fingers stand out of a block's outline at the bowl rim's height.
+TALL_ROOM = 0.03
+#: Tall things nearer than this to a pick or a place are kept off the hand's closing axis.
+HAND_REACH = 0.13
+#: The desk's front (its cabinet and shelf stand at x >= this).
+DESK_FRONT_X = CABINET["x"][0]
+
+
+def _half_turn(angle: float) -> float:
+    """An angle modulo pi (a parallel gripper's symmetry), in [-90, 90) degrees."""
+    return float((angle + np.pi / 2) % np.pi - np.pi / 2)
 
 
 def quarter(angle: float) -> float:
@@ -78,32 +91,73 @@ class DeskOracle:
         end = h.xy + (q - h.q) * h.axis
         return primitive_action(h.xy, 0.0, end, 0.0)
 
+    def _stacked(self, skip: str) -> set[str]:
+        """The blocks in a stack of two, once `skip` is taken away."""
+        out = set()
+        for b in BLOCKS:
+            place = self.env.place_of(b)
+            if b != skip and place.startswith("on:") and place[3:] != skip:
+                out |= {b, place[3:]}
+        return out
+
     def _occupied(self, skip: str) -> list[tuple[np.ndarray, float]]:
-        """Discs of everything on the table (blocks, the bowl), and of the start poses of the
-        blocks a later subtask puts back (kept free for them)."""
+        """Discs of everything on the table (blocks, the bowl; tall ones with `TALL_ROOM` more),
+        and of the start poses of the blocks a later subtask puts back (kept free for them)."""
         env = self.env
-        out = [(env.xy(BOWL), ALL_SHAPES["bowl"].radius)]
+        out = [(env.xy(BOWL), ALL_SHAPES["bowl"].radius + TALL_ROOM)]
         start = env.blocks_xyz("start")
         r = ALL_SHAPES["block"].radius
+        stacked = self._stacked(skip)
         put_back = {t.block for t in env.chain[env.position + 1:] if t.kind == "put_back"}
         for i, b in enumerate(BLOCKS):
             if b != skip:
-                out.append((env.xy(b), r))
+                out.append((env.xy(b), r + (TALL_ROOM if b in stacked else 0.0)))
             if b in put_back:
                 out.append((start[i, :2], r))
         return out
 
-    def _grasp_yaw(self, block: str, closing: float | None = None) -> float:
-        """The block's yaw turned by a quarter turn (its symmetry) to be nearest `closing`."""
-        yaw = self.env.yaw(block)
-        if closing is None:
-            return yaw
-        options = [yaw + k * np.pi / 2 for k in range(-2, 3)]
-        return float(min(options, key=lambda a: abs((a - closing + np.pi / 2) % np.pi - np.pi / 2)))
+    def _tall_things(self, block: str, xy: np.ndarray) -> list[np.ndarray]:
+        """Where tall things stand that a hand holding `block` at xy must keep clear of: the
+        stacks of other blocks, the bowl (unless xy is in it) and the desk's front."""
+        env = self.env
+        out = [env.xy(b) for b in self._stacked(block) if env.place_of(b).startswith("on:")]
+        if np.linalg.norm(xy - env.xy(BOWL)) > ALL_SHAPES["bowl"].radius:
+            out.append(env.xy(BOWL))
+        if xy[0] < DESK_FRONT_X:
+            out.append(np.array([DESK_FRONT_X, xy[1]]))
+        return out
 
-    def _pick_place(self, block: str, xy1, turn: float = 0.0, closing: float | None = None) -> dict:
-        yaw0 = self._grasp_yaw(block, closing)
-        return primitive_action(self.env.xy(block), yaw0, np.asarray(xy1, float), yaw0 + turn)
+    def _hand_cost(self, block: str, xy: np.ndarray, closing: float) -> float:
+        """How far the hand at xy, its fingers closing along `closing`, reaches towards tall
+        things: the hand spans ~10 cm either side of the fingers along that axis."""
+        axis = np.array([np.cos(closing), np.sin(closing)])
+        cost = 0.0
+        for p in self._tall_things(block, xy):
+            d = p - xy
+            dist = float(np.linalg.norm(d))
+            if 0.03 < dist < HAND_REACH:
+                cost += (HAND_REACH - dist) * abs(float(axis @ d)) / dist
+        return cost
+
+    def _pick_place(self, block: str, xy1, turn: float = 0.0, pick_closing: float | None = None,
+                    place_closing: float | None = None) -> dict:
+        """pick_place moving `block` to xy1 and turning it by `turn`. Of the block's two grasps
+        (a quarter turn apart, its symmetry), the one whose hand keeps clearest of tall things
+        at both ends (the smaller turn in the hand where that does not tell). `pick_closing` / `place_closing`
+        fix the fingers' closing axis (mod pi) at one end; a fixed place axis replaces `turn`
+        (the block stays square to it: the drawer's tray)."""
+        env = self.env
+        xy0, xy1, yaw = env.xy(block), np.asarray(xy1, float), env.yaw(block)
+        picks = [yaw, yaw + np.pi / 2]
+        if pick_closing is not None:
+            picks = [min(picks, key=lambda a: abs(_half_turn(a - pick_closing)))]
+        options = []
+        for pick in picks:
+            place = pick + (_half_turn(place_closing - pick) if place_closing is not None else turn)
+            options.append((self._hand_cost(block, xy0, pick) + self._hand_cost(block, xy1, place), pick, place))
+        # ties: the smaller turn in the hand, then the block's own yaw
+        _, pick, place = min(options, key=lambda o: (round(o[0], 4), round(abs(o[2] - o[1]), 4)))
+        return primitive_action(xy0, pick, xy1, place)
 
     # ------------------------------------------------------------------ the subtasks
     def next_action(self) -> dict | None:
@@ -129,10 +183,10 @@ class DeskOracle:
         if kind in ("turn_on_led", "turn_off_led"):
             h = self._handle("button")
             return primitive_action(h.xy, 0.0, h.xy, 0.0)
-        in_drawer = env.place_of(b) == "drawer"
-        closing = np.pi / 2 if in_drawer or kind == "put_in_drawer" else None
+        # in the drawer the fingers close across the tray, where they have room between its walls
+        closing = np.pi / 2 if env.place_of(b) == "drawer" else None
         if kind == "put_in_drawer":  # square to the tray, so that a later grasp closes across it
-            return self._pick_place(b, self._drawer_slot(b), turn=-quarter(env.yaw(b)), closing=closing)
+            return self._pick_place(b, self._drawer_slot(b), place_closing=np.pi / 2)
         if kind == "put_on_shelf":
             return self._pick_place(b, self._shelf_slot(b))
         if kind == "put_in_bowl":
@@ -147,10 +201,10 @@ class DeskOracle:
             i = BLOCKS.index(b)
             start_xy = env.blocks_xyz("start")[i, :2]
             start_yaw = float(env.task_state["start_yaw"][0, i])
-            return self._pick_place(b, start_xy, turn=quarter(start_yaw - env.yaw(b)), closing=closing)
+            return self._pick_place(b, start_xy, turn=quarter(start_yaw - env.yaw(b)), pick_closing=closing)
         # take out of the drawer / off the shelf / out of the bowl, unstack: a free spot on the table
         spot = free_spot(self.rng, TABLE_REGION, self._occupied(b), ALL_SHAPES["block"].radius)
-        return self._pick_place(b, spot, closing=closing)
+        return self._pick_place(b, spot, pick_closing=closing)
 
     def _drawer_slot(self, block: str) -> np.ndarray:
         env = self.env
