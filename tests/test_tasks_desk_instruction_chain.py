@@ -230,20 +230,22 @@ def test_parts_and_led_round_trip_through_the_state_dict(env):
     assert torch.equal(base.task_state["subtask_parts"], saved["task"]["subtask_parts"])
 
 
-def test_maniskill_replay_reproduces_a_chain_episode_and_converts_it_to_ee_control(tmp_path):
+def test_maniskill_converts_a_chain_episode_to_ee_control(tmp_path):
     out = tmp_path / "chains"
     gen_demos.main(["--out", str(out), "--obs-res", "32", "--task", "chains", "--num-episodes", "1", "--size", "2",
                     "--no-images"])
     (path,) = sorted(out.glob("*.h5"))
     meta = json.loads(path.with_suffix(".json").read_text())
     assert meta["episodes"] and meta["episodes"][0]["success"]
-    # by the recorded pd_joint_pos actions, and converted to pd_ee_delta_pose (ManiSkill's own tool,
-    # which keeps only the conversions that still succeed)
-    for extra in ([], ["-c", "pd_ee_delta_pose", "--save-traj"]):
-        proc = subprocess.run([sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path",
-                               str(path), *extra], capture_output=True, text=True, cwd=REPO, timeout=300)
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        assert "1/1=100.00%" in proc.stdout, proc.stdout[-2000:] + proc.stderr[-2000:]
+    # converted to pd_ee_delta_pose by ManiSkill's own tool: it replays the recorded pd_joint_pos
+    # actions step by step in one env and tracks that env's end-effector in another, keeping the
+    # conversion only if the tracking env succeeds (the replay by actions alone is
+    # tests/test_gen_demos.py's, on the sweep)
+    proc = subprocess.run([sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path",
+                           str(path), "-c", "pd_ee_delta_pose", "--save-traj"],
+                          capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "1/1=100.00%" in proc.stdout, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert list(out.glob("*pd_ee_delta_pose*.h5"))
 
 
