@@ -155,8 +155,10 @@ class DeskOracle:
         for pick in picks:
             place = pick + (_half_turn(place_closing - pick) if place_closing is not None else turn)
             options.append((self._hand_cost(block, xy0, pick) + self._hand_cost(block, xy1, place), pick, place))
-        # ties: the smaller turn in the hand, then the block's own yaw
-        _, pick, place = min(options, key=lambda o: (round(o[0], 4), round(abs(o[2] - o[1]), 4)))
+        # the reach to the centimetre, then the smaller turn in the hand (a turn past 45 degrees
+        # looks like a small one the other way: demos keep them for where the reach needs them),
+        # then the block's own yaw
+        _, pick, place = min(options, key=lambda o: (round(o[0], 2), round(abs(o[2] - o[1]), 4)))
         return primitive_action(xy0, pick, xy1, place)
 
     # ------------------------------------------------------------------ the subtasks
