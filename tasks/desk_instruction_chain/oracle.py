@@ -143,9 +143,9 @@ class DeskOracle:
                     place_closing: float | None = None) -> dict:
         """pick_place moving `block` to xy1 and turning it by `turn`. Of the block's two grasps
         (a quarter turn apart, its symmetry), the one whose hand keeps clearest of tall things
-        at both ends (the smaller turn in the hand where that does not tell). `pick_closing` / `place_closing`
-        fix the fingers' closing axis (mod pi) at one end; a fixed place axis replaces `turn`
-        (the block stays square to it: the drawer's tray)."""
+        at both ends (the smaller turn in the hand where that does not tell). `pick_closing` /
+        `place_closing` fix the fingers' closing axis (mod pi) at one end; a fixed place axis
+        replaces `turn` (the block stays square to it: the drawer's tray)."""
         env = self.env
         xy0, xy1, yaw = env.xy(block), np.asarray(xy1, float), env.yaw(block)
         picks = [yaw, yaw + np.pi / 2]
