@@ -5,7 +5,9 @@ should end (the primitive wrapper slides or presses what `handle_at` reports the
 moved by `pick_place`: into a free slot of the open drawer or of the shelf, into the bowl, onto
 another block (turned to match it), to a free spot on the table, turned in place, along y, or
 back to its start pose. Grasps in the drawer close across the tray (along y), where the fingers
-have room between its walls.
+have room between its walls. The motion plans do not see the scene, so of a block's two grasps
+the oracle takes the one whose hand (wide along the fingers' closing axis) points least at
+tall things near the pick and the place: stacks, the bowl, the desk's front.
 """
 
 from __future__ import annotations
