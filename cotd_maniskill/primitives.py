@@ -413,7 +413,7 @@ class PrimitiveExecutor:
             return [((*p0, transit_z), yaw_pick), ((*p0, grasp_z), yaw_pick), ((*p0, transit_z), yaw_pick),
                     ((*p1, transit_z), yaw_place), ((*p1, place_z), yaw_place)]
 
-        attempts, reasons, unplanned = 0, [], None
+        attempts, reasons, unplanned = 0, [], False
         for offset in GRASP_YAW_OFFSETS:
             candidates = grasp_yaw_candidates(yaw0 + offset, delta, symmetric_pi)
             chosen = self._best_yaws(candidates, waypoints)
@@ -428,7 +428,7 @@ class PrimitiveExecutor:
                 self._move(top_down_pose((*tcp0, grasp_z), yaw_pick), "the grasp pose")
             except PrimitiveFailed as err:
                 reasons.append(f"yaw offset {offset:+.2f}: {err.detail}")
-                unplanned = unplanned or err
+                unplanned = True
                 continue
             attempts += 1
             self._set_gripper(GRIPPER_CLOSED)
@@ -458,7 +458,7 @@ class PrimitiveExecutor:
             self._move(top_down_pose((*tcp1, transit_z), yaw_place), "retreat")
             return PrimitiveResult(executed=True, grasp_attempts=attempts, picked=actor.name,
                                    extra={"yaw_pick": yaw_pick, "yaw_place": yaw_place})
-        if unplanned is not None and not attempts:  # no yaw had a way down to the grasp
+        if unplanned and not attempts:  # no yaw had a way down to the grasp
             raise PrimitiveFailed(Failure.PLANNING_FAILED, "; ".join(reasons), grasp_attempts=0)
         failure = Failure.GRASP_MISSED if attempts else Failure.UNREACHABLE
         raise PrimitiveFailed(failure, "; ".join(reasons), grasp_attempts=attempts)
