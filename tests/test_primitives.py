@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from transforms3d.quaternions import quat2mat
 
 from cotd_maniskill.assets.shapes import ALL_SHAPES, CONTAINERS, SHAPES
 from cotd_maniskill.bench import random_target
@@ -187,7 +188,6 @@ def test_pick_place_tries_another_yaw_where_one_has_no_plan(block_env, monkeypat
 
 def _closing_yaw(pose: np.ndarray) -> float:
     """The yaw of the fingers' closing axis of a top-down TCP pose [x, y, z, qw, qx, qy, qz]."""
-    from transforms3d.quaternions import quat2mat
     axis = quat2mat(pose[3:7])[:, 1]
     return float(np.arctan2(axis[1], axis[0]))
 
