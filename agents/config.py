@@ -564,6 +564,8 @@ class PlannerConfig(ConfigBase):
 LOW_LEVEL_ENCODERS = ("top-view-maps", "cross-attention", "conv-keypoints")
 NORMALIZER_MODES = ("minmax", "meanstd")
 DP_PREDICTION_TYPES = ("epsilon", "sample")
+#: How the map `gcbc` reads the object's turn (`LowLevelConfig.turn`).
+TURN_READERS = ("bins", "rotated-crops")
 #: The tabletop workspace (x_min, x_max, y_min, y_max), metres: `cotd_maniskill.workspace.WORKSPACE`
 #: (not imported: configs load without the world's code); a test checks the two agree.
 DEFAULT_WORKSPACE = (-0.30, 0.10, -0.30, 0.30)
@@ -588,7 +590,12 @@ class LowLevelConfig(ConfigBase):
       the top views (`top_view_index` in the data's views) gives pick and place maps over the
       pixels of `workspace` (x_min, x_max, y_min, y_max; pixels map to the table through the top
       camera's geometry); `gcbc` reads `yaw_bins` yaw bins at the chosen pixels (loss weight
-      `yaw_loss_weight`), `dp` samples the features at its noisy action and trains the maps
+      `yaw_loss_weight`): the grasp yaw from the features at the pick, the object's turn as
+      `turn` says, "bins" (classified from the features at pick and place: only turns the
+      training set showed are ever predicted) or "rotated-crops" (`agents.rotated_crops`: the
+      observation's crop at the pick, of radius `turn_crop_m` metres, turned by every bin's angle
+      and matched with the subgoal's crop at the place; equivariant, so a turn never
+      demonstrated is read as well as one that was); `dp` samples the features at its noisy action and trains the maps
       beside its diffusion loss with weight `map_loss_weight`; `flip_augment` trains both on
       samples mirrored at random about the workspace's axes, `reverse_augment` on pick-and-place
       samples played backwards (subgoal and observation, place and pick swapped),
@@ -611,6 +618,8 @@ class LowLevelConfig(ConfigBase):
     top_view_index: int = 1
     workspace: tuple[float, ...] = DEFAULT_WORKSPACE
     yaw_bins: int = 36
+    turn: str = "bins"
+    turn_crop_m: float = 0.045
     yaw_loss_weight: float = 0.5
     map_loss_weight: float = 1.0
     flip_augment: bool = True
@@ -642,7 +651,8 @@ class LowLevelConfig(ConfigBase):
     def validate(self):
         self._one_of("head", head_names())
         self._one_of("encoder", LOW_LEVEL_ENCODERS)
-        self._positive("keypoints", "yaw_bins")
+        self._positive("keypoints", "yaw_bins", "turn_crop_m")
+        self._one_of("turn", TURN_READERS)
         if not self.conv_channels or not all(c > 0 for c in self.conv_channels):
             self._fail("conv_channels", f"must be positive ints, got {self.conv_channels!r}")
         if self.encoder == "conv-keypoints" and any(c % 8 for c in self.conv_channels):

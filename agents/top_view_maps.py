@@ -236,6 +236,8 @@ class MapOutput:
     pick_logits: torch.Tensor  # (B, H, W), masked
     pick_rc: torch.Tensor  # (B, 2) the pick the place stream was given (demonstrated or predicted)
     place_logits: torch.Tensor  # (B, H, W), masked
+    obs_top: torch.Tensor  # (B, 3, H, W) the top view of x the maps read, in [-1, 1]
+    goal_top: torch.Tensor | None  # the same of the subgoal (None where the goal is a vector)
 
 
 class TopViewMaps(nn.Module):
@@ -256,11 +258,15 @@ class TopViewMaps(nn.Module):
     def channels(self) -> int:
         return self.cfg.map_channels[0]
 
+    goal_is_image = True
+
+    def top_view(self, rgb: torch.Tensor) -> torch.Tensor:
+        """(B, V, 3, H, W) uint8 views -> the top one (B, 3, H, W) in [-1, 1]."""
+        return rgb[:, self.cfg.top_view_index].float() / 127.5 - 1.0
+
     def encode(self, obs_rgb: torch.Tensor, goal_rgb: torch.Tensor, end_effector: torch.Tensor) -> torch.Tensor:
         check_images(self.cfg, obs_rgb=obs_rgb, goal_rgb=goal_rgb)
-        v = self.cfg.top_view_index
-        obs = obs_rgb[:, v].float() / 127.5 - 1.0
-        goal = goal_rgb[:, v].float() / 127.5 - 1.0
+        obs, goal = self.top_view(obs_rgb), self.top_view(goal_rgb)
         return self.unet(torch.cat([obs, goal, goal - obs, self.end_effector_planes(end_effector, obs)], dim=1))
 
     def end_effector_planes(self, end_effector: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
@@ -284,7 +290,8 @@ class TopViewMaps(nn.Module):
         pick_logits = self._masked(self.pick(features)[:, 0])
         if pick_rc is None:
             pick_rc = refined_argmax(pick_logits)
-        return MapOutput(features, pick_logits, pick_rc, self.place_logits(features, pick_rc))
+        return MapOutput(features, pick_logits, pick_rc, self.place_logits(features, pick_rc), self.top_view(obs_rgb),
+                         self.top_view(goal_rgb) if self.goal_is_image else None)
 
     def training_forward(self, obs_rgb, goal_rgb, end_effector, action, generator=None):
         """The maps of a training batch: the samples augmented as the config says (in training
@@ -323,6 +330,8 @@ class ConditionedTopViewMaps(TopViewMaps):
     `vima.action_decoder="maps"`). Its config must turn flips, reversals and recolourings off:
     the condition could not follow them."""
 
+    goal_is_image = False
+
     def __init__(self, cfg: LowLevelConfig, cond_dim: int):
         super().__init__(cfg, image_planes=3)
         self.film = nn.Linear(cond_dim, 2 * self.channels)
@@ -331,7 +340,7 @@ class ConditionedTopViewMaps(TopViewMaps):
 
     def encode(self, obs_rgb: torch.Tensor, cond: torch.Tensor, end_effector: torch.Tensor) -> torch.Tensor:
         check_images(self.cfg, obs_rgb=obs_rgb)
-        obs = obs_rgb[:, self.cfg.top_view_index].float() / 127.5 - 1.0
+        obs = self.top_view(obs_rgb)
         features = self.unet(torch.cat([obs, self.end_effector_planes(end_effector, obs)], dim=1))
         gamma, beta = self.film(cond.to(features.dtype)).chunk(2, dim=1)
         return features * (1 + gamma[:, :, None, None]) + beta[:, :, None, None]

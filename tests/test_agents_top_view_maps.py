@@ -82,7 +82,15 @@ def test_bilinear_target_and_refined_argmax_recover_sub_pixel_positions():
 
 # ------------------------------------------------------------------------------ the heads
 def config(head: str, **overrides) -> LowLevelConfig:
+    """`head` is a registered head, or "gcbc+rotated-crops" (gcbc with `turn="rotated-crops"`)."""
+    head, _, turn = head.partition("+")
+    if turn:
+        overrides["turn"] = turn
     return LowLevelConfig.from_preset("cpu-tiny", head=head, encoder="top-view-maps", **overrides)
+
+
+#: The heads and gcbc turn readers the workspace and save / load tests sweep.
+HEAD_VARIANTS = ["gcbc", "gcbc+rotated-crops", "dp"]
 
 
 def moved_squares(n: int, size: int = 32, side: int = 3, seed: int = 0):
@@ -137,7 +145,7 @@ def test_heads_registry_lists_both_and_refuses_others():
         config("transporter")
 
 
-@pytest.mark.parametrize("head", ["gcbc", "dp"])
+@pytest.mark.parametrize("head", ["gcbc", "dp"])  # rotated crops learn in test_agents_rotated_crops
 def test_head_overfits_a_few_samples_to_their_actions(head):
     torch.manual_seed(0)
     prev, cur, action = moved_squares(4)
@@ -168,7 +176,7 @@ def test_head_learns_where_to_pick_and_place_on_held_out_squares(head):
     assert pick.median() < 1.5 and place.median() < 1.5, (pick.median(), place.median())
 
 
-@pytest.mark.parametrize("head", ["gcbc", "dp"])
+@pytest.mark.parametrize("head", HEAD_VARIANTS)
 def test_actions_never_leave_the_workspace(head):
     """Untrained, on noise, on a subgoal identical to the observation: every pick and place is on
     the workspace, finite, and the same for the same input."""
@@ -191,7 +199,7 @@ def test_actions_never_leave_the_workspace(head):
         assert torch.equal(action, again)
 
 
-@pytest.mark.parametrize("head", ["gcbc", "dp"])
+@pytest.mark.parametrize("head", HEAD_VARIANTS)
 def test_map_head_save_load_gives_identical_actions(tmp_path, head):
     torch.manual_seed(0)
     prev, cur, action = moved_squares(6)

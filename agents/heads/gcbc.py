@@ -6,7 +6,10 @@
   and place / push-end pixels by cross-entropy over the maps, the yaws as bins read from the
   features at those pixels: the grasp yaw over [0, pi) (a parallel gripper grasps the same turned
   by pi, and the primitive tries other grasp yaws itself), the object's turn yaw1 - yaw0 over
-  the full circle. Acting: the refined argmax of each map, the argmax bin of each yaw.
+  the full circle, classified from the features at both pixels (`cfg.turn` "bins") or by
+  matching the observation's crop at the pick, turned by each bin's angle, with the subgoal's
+  crop at the place ("rotated-crops", `agents.rotated_crops`). Acting: the refined argmax of
+  each map, the argmax bin of each yaw.
 """
 
 from __future__ import annotations
@@ -21,7 +24,8 @@ from agents.config import LowLevelConfig
 from agents.heads import HEADS
 from agents.low_level_encoders import VectorFeature, mlp
 from agents.normalizer import ActionNormalizer
-from agents.top_view_maps import TopViewMaps, refined_argmax, sample_features
+from agents.rotated_crops import RotatedCropTurn, crop_pixels
+from agents.top_view_maps import MapOutput, TopViewMaps, refined_argmax, sample_features
 
 
 
@@ -76,16 +80,25 @@ class MapGCBC(nn.Module):
         self.grasp_bins = YawBins(cfg.yaw_bins, math.pi)
         self.turn_bins = YawBins(cfg.yaw_bins, 2 * math.pi)
         self.grasp_yaw = mlp([c, cfg.mlp_hidden, cfg.yaw_bins])
-        self.turn_yaw = mlp([2 * c, cfg.mlp_hidden, cfg.yaw_bins])
+        if cfg.turn == "rotated-crops":
+            if not self.maps.goal_is_image:
+                raise ValueError("low_level.turn='rotated-crops' matches crops of the subgoal image; these maps "
+                                 "are conditioned on a vector: use turn='bins'")
+            angles = self.turn_bins.angle(torch.arange(cfg.yaw_bins))
+            self.turn_yaw = RotatedCropTurn(angles, crop_pixels(cfg.turn_crop_m, self.maps.grid.metres_per_pixel()))
+        else:
+            self.turn_yaw = mlp([2 * c, cfg.mlp_hidden, cfg.yaw_bins])
 
-    def _yaw_logits(self, features, pick_rc, place_rc):
-        at = sample_features(features, self.maps.grid, torch.stack([pick_rc, place_rc], dim=1))  # (B, 2, C)
+    def _yaw_logits(self, out: MapOutput, pick_rc, place_rc):
+        at = sample_features(out.features, self.maps.grid, torch.stack([pick_rc, place_rc], dim=1))  # (B, 2, C)
+        if self.cfg.turn == "rotated-crops":
+            return self.grasp_yaw(at[:, 0]), self.turn_yaw(out.obs_top, out.goal_top, pick_rc, place_rc)
         return self.grasp_yaw(at[:, 0]), self.turn_yaw(at.flatten(1))
 
     def loss(self, obs_rgb, goal_rgb, end_effector, action, normalizer: ActionNormalizer = None, generator=None):
         out, action, pick_rc, place_rc, map_loss, info = self.maps.training_forward(obs_rgb, goal_rgb, end_effector,
                                                                                      action, generator)
-        grasp_logits, turn_logits = self._yaw_logits(out.features, pick_rc, place_rc)
+        grasp_logits, turn_logits = self._yaw_logits(out, pick_rc, place_rc)
         yaw0, yaw1 = action[:, 2], action[:, 5]
         grasp_target = self.grasp_bins.index(yaw0)
         turn_target = self.turn_bins.index(wrap_angle(yaw1 - yaw0))
@@ -100,7 +113,7 @@ class MapGCBC(nn.Module):
         grid = self.maps.grid
         out = self.maps(obs_rgb, goal_rgb, end_effector)
         place_rc = refined_argmax(out.place_logits)
-        grasp_logits, turn_logits = self._yaw_logits(out.features, out.pick_rc, place_rc)
+        grasp_logits, turn_logits = self._yaw_logits(out, out.pick_rc, place_rc)
         yaw0 = self.grasp_bins.angle(grasp_logits.argmax(dim=1))
         yaw1 = wrap_angle(yaw0 + self.turn_bins.angle(turn_logits.argmax(dim=1)))
         p0, p1 = grid.to_table(out.pick_rc), grid.to_table(place_rc)

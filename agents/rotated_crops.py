@@ -1,0 +1,96 @@
+"""The object's turn read by matching rotated crops, as Transporter Networks' place stream.
+
+A turn-bin classifier on features (the `bins` turn of `agents.heads.gcbc`) can only predict the
+turns its training set showed: a bin never demonstrated is never chosen, so the L3 levels' novel
+"rotate it N degrees" demands fail however clearly the subgoal shows the turned object. Matching
+is equivariant by construction instead (Zeng et al. 2020): the observation's crop around the pick
+is turned by every candidate angle and compared with the subgoal's crop around the place,
+
+    logit_k = < phi_q(turn_k(crop of x at the pick)), phi_k(crop of g at the place) >
+
+so the network only has to learn features that tell an object's orientation apart; which angle
+matches is geometry. Trained on turns near 0 (every other angle is then a negative), it scores a
+90 degree turn it never saw as well as one it did. Both crops show only the pixels that changed
+between x and g (`cotd_maniskill.residual.rgb_changed`, the project's one rule), with the changed
+mask as a fourth channel: what moved is the object, seen in its own colours at both ends, while
+what stayed (a container's walls around it, which turn with the crop but not in the scene, and
+the floors it left and reached, of different colours) is blanked; it would otherwise teach a
+shortcut (walls aligned = no turn) that fails on every novel turn. A symmetric object matches at
+each of its symmetries, which all solve the task. Crops are taken in table metres through the top
+camera's map (`cotd_maniskill.top_view`: a pixel step is minus a table step along both axes, a
+point reflection, which commutes with rotations), and a disc mask drops the corners a turn brings
+in.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cotd_maniskill.residual import rgb_changed
+
+
+def crop_pixels(radius_m: float, metres_per_pixel: float) -> int:
+    """The odd side (pixels) of a crop reaching `radius_m` from its centre pixel."""
+    return 2 * max(1, math.ceil(radius_m / metres_per_pixel)) + 1
+
+
+def rotated_crops(images: torch.Tensor, centre_rc: torch.Tensor, angles: torch.Tensor, side: int) -> torch.Tensor:
+    """Crops (B, K, C, side, side) of `images` (B, C, H, W) around the continuous pixels
+    `centre_rc` (B, 2), the content turned counter-clockwise seen from above by each of `angles`
+    (K,) radians: crop pixel offset d shows the source at centre + R(-angle) d (offsets in
+    (row, col), which the top view maps to (x, y) by a point reflection), so an object at yaw
+    `a` in the source appears at yaw `a + angle`. Bilinear; outside the image reads as zero."""
+    b, c, h, w = images.shape
+    k = angles.shape[0]
+    half = side // 2
+    steps = torch.arange(-half, half + 1, device=images.device, dtype=images.dtype)
+    dr, dc = torch.meshgrid(steps, steps, indexing="ij")  # (S, S)
+    cos, sin = angles.to(images.dtype).cos()[:, None, None], angles.to(images.dtype).sin()[:, None, None]
+    src_r = dr * cos + dc * sin  # R(-angle) applied to (dr, dc) read as (x, y)
+    src_c = -dr * sin + dc * cos  # (K, S, S)
+    rows = centre_rc[:, 0, None, None, None].to(images.dtype) + src_r  # (B, K, S, S)
+    cols = centre_rc[:, 1, None, None, None].to(images.dtype) + src_c
+    grid = torch.stack([(cols + 0.5) / w * 2 - 1, (rows + 0.5) / h * 2 - 1], dim=-1)  # x = col, y = row
+    out = F.grid_sample(images, grid.reshape(b, k * side, side, 2), mode="bilinear", padding_mode="zeros",
+                        align_corners=False)  # (B, C, K * S, S)
+    return out.reshape(b, c, k, side, side).transpose(1, 2)
+
+
+def disc_mask(side: int) -> torch.Tensor:
+    """(side, side) 1 inside the crop's inscribed disc, 0 in the corners a turn brings in."""
+    steps = torch.arange(side, dtype=torch.float32) - side // 2
+    return ((steps[:, None] ** 2 + steps[None, :] ** 2) <= (side / 2) ** 2).float()
+
+
+def _encoder(cin: int, width: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, width, 3, padding=1), nn.Mish(), nn.Conv2d(width, width, 3, padding=1),
+                         nn.Mish(), nn.Conv2d(width, width, 3, padding=1))
+
+
+class RotatedCropTurn(nn.Module):
+    """Turn logits (B, K) over the angles `angles` (K,) by matching the observation's crop at the
+    pick, turned by each angle, with the subgoal's crop at the place (see the module docstring)."""
+
+    def __init__(self, angles: torch.Tensor, side: int, width: int = 32):
+        super().__init__()
+        self.side = side
+        self.register_buffer("angles", angles.float(), persistent=False)
+        self.register_buffer("mask", disc_mask(side), persistent=False)
+        self.query = _encoder(4, width)
+        self.key = _encoder(4, width)
+        self.scale = nn.Parameter(torch.tensor(1.0 / math.sqrt(width * side)))
+
+    def forward(self, obs: torch.Tensor, goal: torch.Tensor, pick_rc: torch.Tensor, place_rc: torch.Tensor):
+        """obs, goal: top views (B, 3, H, W) in [-1, 1]; pick_rc, place_rc: (B, 2) continuous pixels."""
+        b, k, s = obs.shape[0], self.angles.shape[0], self.side
+        changed = rgb_changed(obs, goal, levels_per_unit=127.5)[:, None].to(obs.dtype)
+        q = rotated_crops(torch.cat([obs * changed, changed], dim=1), pick_rc, self.angles, s)  # what left the pick
+        q = q.reshape(b * k, 4, s, s)
+        key = rotated_crops(torch.cat([goal * changed, changed], dim=1), place_rc, self.angles[:1] * 0, s)[:, 0]
+        fq = self.query(q * self.mask).reshape(b, k, -1, s, s) * self.mask
+        fk = self.key(key * self.mask) * self.mask
+        return self.scale * (fq * fk[:, None]).sum(dim=(2, 3, 4))

@@ -1,0 +1,122 @@
+"""The turn read by matching rotated crops (`agents.rotated_crops`, `low_level.turn="rotated-crops"`)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from agents.config import LowLevelConfig
+from agents.low_level import LowLevelPolicy
+from agents.rotated_crops import crop_pixels, disc_mask, rotated_crops
+from cotd_maniskill.top_view import pixel_to_table, table_to_pixel, top_metres_per_pixel, workspace_pixel_mask
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread(one_torch_thread):
+    """Every test here runs on one torch thread (see conftest)."""
+
+
+def t_shape(local: np.ndarray, arm: float) -> np.ndarray:
+    """Inside a T in its own frame (..., 2) metres: a bar across y at the front, a stem along -x."""
+    x, y = local[..., 0], local[..., 1]
+    bar = (x > 0.2 * arm) & (x < 0.6 * arm) & (np.abs(y) < arm)
+    stem = (x > -arm) & (x <= 0.2 * arm) & (np.abs(y) < 0.2 * arm)
+    return bar | stem
+
+
+def draw(size: int, objects, arm: float, supersample: int = 4) -> torch.Tensor:
+    """A (3, size, size) top view in [-1, 1]: a grey table and T shapes at (x, y, yaw) table poses,
+    each pixel the mean of `supersample`^2 points inside it."""
+    sub = (np.arange(supersample) + 0.5) / supersample - 0.5
+    rows, cols = np.meshgrid(np.arange(size, dtype=np.float64), np.arange(size, dtype=np.float64), indexing="ij")
+    rr = rows[..., None, None] + sub[:, None]
+    cc = cols[..., None, None] + sub[None, :]
+    xy = pixel_to_table(np.stack(np.broadcast_arrays(rr, cc), axis=-1), size)
+    cover = np.zeros((size, size))
+    for x, y, yaw in objects:
+        d = xy - np.array([x, y])
+        c, s = math.cos(-yaw), math.sin(-yaw)
+        local = np.stack([c * d[..., 0] - s * d[..., 1], s * d[..., 0] + c * d[..., 1]], axis=-1)
+        cover = np.maximum(cover, t_shape(local, arm).mean(axis=(-1, -2)))
+    image = -0.2 + 1.1 * cover
+    return torch.from_numpy(np.stack([image, 0.5 * image, -image])).float()
+
+
+@pytest.mark.parametrize("turn_deg", [90, -60, 150, 0])
+def test_the_observation_crop_turned_by_the_objects_turn_matches_the_subgoal_crop(turn_deg):
+    size, arm = 128, 0.025
+    yaw0, turn = math.radians(20), math.radians(turn_deg)
+    pick, place = (-0.15, 0.12), (-0.02, -0.1)
+    obs = draw(size, [(*pick, yaw0)], arm)[None]
+    goal = draw(size, [(*place, yaw0 + turn)], arm)[None]
+    side = crop_pixels(0.035, top_metres_per_pixel(size))
+    angles = torch.arange(36) * (2 * math.pi / 36)
+    rc = lambda p: table_to_pixel(torch.tensor([p], dtype=torch.float64), size).float()
+    query = rotated_crops(obs, rc(pick), angles, side)[0]  # (K, 3, S, S)
+    key = rotated_crops(goal, rc(place), angles[:1], side)[0, 0]
+    ssd = (((query - key) * disc_mask(side)) ** 2).sum(dim=(1, 2, 3))
+    best = angles[ssd.argmin()].item()
+    assert abs(math.remainder(best - turn, 2 * math.pi)) < math.radians(5.1), (math.degrees(best), turn_deg)
+
+
+def test_crop_side_is_odd_and_reaches_the_radius():
+    assert crop_pixels(0.045, 0.0106) == 11
+    assert crop_pixels(0.001, 0.01) == 3
+
+
+def turned_ts(n: int, turns_deg, size: int = 32, seed: int = 0):
+    """n (x_prev, x_cur, action) of a T moved across the workspace and turned by one of
+    `turns_deg`, as uint8 (n, 2, 3, size, size) with both views the same."""
+    rng = np.random.default_rng(seed)
+    rows, cols = np.nonzero(workspace_pixel_mask(size))
+    lo = pixel_to_table(np.array([rows.max() - 4.0, cols.max() - 4.0]), size)
+    hi = pixel_to_table(np.array([rows.min() + 4.0, cols.min() + 4.0]), size)
+    prev, cur, actions = [], [], []
+    for _ in range(n):
+        p0, p1 = rng.uniform(lo, hi), rng.uniform(lo, hi)
+        yaw0 = rng.uniform(-math.pi, math.pi)
+        yaw1 = yaw0 + math.radians(rng.choice(turns_deg))
+        for out, pose in ((prev, (*p0, yaw0)), (cur, (*p1, yaw1))):
+            image = ((draw(size, [pose], arm=0.06) + 1) * 127.5).round().clamp(0, 255).to(torch.uint8)
+            out.append(torch.stack([image, image]))
+        actions.append([*p0, math.remainder(yaw0, math.pi), *p1, math.remainder(yaw0, math.pi) + yaw1 - yaw0])
+    return torch.stack(prev), torch.stack(cur), torch.tensor(actions, dtype=torch.float32)
+
+
+def fitted(turn: str, prev, cur, action, steps: int) -> LowLevelPolicy:
+    torch.manual_seed(0)
+    cfg = LowLevelConfig.from_preset("cpu-tiny", head="gcbc", encoder="top-view-maps", turn=turn, turn_crop_m=0.07, yaw_bins=12,
+                                     flip_augment=False, reverse_augment=False, colour_augment=False)
+    policy = LowLevelPolicy(cfg)
+    policy.normalizer.fit(action)
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(1)
+    ee = torch.zeros(len(action), dtype=torch.long)
+    for _ in range(steps):
+        idx = torch.randint(0, len(action), (16,), generator=g)
+        loss, _ = policy(prev[idx], cur[idx], ee[idx], action[idx], generator=g)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    return policy.eval()
+
+
+def turn_errors_deg(policy: LowLevelPolicy, prev, cur, action) -> np.ndarray:
+    got = policy.act(prev, cur, torch.zeros(len(action), dtype=torch.long))
+    err = (got[:, 5] - got[:, 2]) - (action[:, 5] - action[:, 2])
+    return np.degrees(np.abs(np.remainder(err.numpy() + math.pi, 2 * math.pi) - math.pi))
+
+
+@pytest.mark.slow  # about a minute; the crops' geometry is checked quickly above, the head's path in test_agents_top_view_maps
+def test_rotated_crops_read_turns_never_demonstrated_where_bins_cannot():
+    """Trained on a T moved without a turn (and by a few small ones), tested on turns of 90-180
+    degrees: the bins never predict such a turn, the matched crops mostly do."""
+    prev, cur, action = turned_ts(48, [0, 0, 10, -10])
+    test_prev, test_cur, test_action = turned_ts(12, [90, -90, 180, 135], seed=1)
+    errors = {turn: turn_errors_deg(fitted(turn, prev, cur, action, steps=120), test_prev, test_cur, test_action)
+              for turn in ("bins", "rotated-crops")}
+    assert np.mean(errors["bins"] < 20) <= 0.1, errors["bins"]
+    assert np.mean(errors["rotated-crops"] < 20) >= 0.6, errors["rotated-crops"]
