@@ -595,7 +595,9 @@ class LowLevelConfig(ConfigBase):
       training set showed are ever predicted) or "rotated-crops" (`agents.rotated_crops`: the
       observation's crop at the pick, of radius `turn_crop_m` metres, turned by every bin's angle
       and matched with the subgoal's crop at the place; equivariant, so a turn never
-      demonstrated is read as well as one that was); `dp` samples the features at its noisy action and trains the maps
+      demonstrated is read as well as one that was; in training the subgoal's crop of a
+      `turn_augment` share of the samples is turned by a random bin, so that every turn is
+      trained); `dp` samples the features at its noisy action and trains the maps
       beside its diffusion loss with weight `map_loss_weight`; `flip_augment` trains both on
       samples mirrored at random about the workspace's axes, `reverse_augment` on pick-and-place
       samples played backwards (subgoal and observation, place and pick swapped),
@@ -620,6 +622,7 @@ class LowLevelConfig(ConfigBase):
     yaw_bins: int = 36
     turn: str = "bins"
     turn_crop_m: float = 0.045
+    turn_augment: float = 0.5
     yaw_loss_weight: float = 0.5
     map_loss_weight: float = 1.0
     flip_augment: bool = True
@@ -653,6 +656,8 @@ class LowLevelConfig(ConfigBase):
         self._one_of("encoder", LOW_LEVEL_ENCODERS)
         self._positive("keypoints", "yaw_bins", "turn_crop_m")
         self._one_of("turn", TURN_READERS)
+        if not 0.0 <= self.turn_augment <= 1.0:
+            self._fail("turn_augment", f"must be a share in [0, 1], got {self.turn_augment!r}")
         if not self.conv_channels or not all(c > 0 for c in self.conv_channels):
             self._fail("conv_channels", f"must be positive ints, got {self.conv_channels!r}")
         if self.encoder == "conv-keypoints" and any(c % 8 for c in self.conv_channels):

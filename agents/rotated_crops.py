@@ -41,17 +41,19 @@ def crop_pixels(radius_m: float, metres_per_pixel: float) -> int:
 def rotated_crops(images: torch.Tensor, centre_rc: torch.Tensor, angles: torch.Tensor, side: int) -> torch.Tensor:
     """Crops (B, K, C, side, side) of `images` (B, C, H, W) around the continuous pixels
     `centre_rc` (B, 2), the content turned counter-clockwise seen from above by each of `angles`
-    (K,) radians: crop pixel offset d shows the source at centre + R(-angle) d (offsets in
-    (row, col), which the top view maps to (x, y) by a point reflection), so an object at yaw
-    `a` in the source appears at yaw `a + angle`. Bilinear; outside the image reads as zero."""
+    radians, (K,) for every sample or (B, K) per sample: crop pixel offset d shows the source at
+    centre + R(-angle) d (offsets in (row, col), which the top view maps to (x, y) by a point
+    reflection), so an object at yaw `a` in the source appears at yaw `a + angle`. Bilinear;
+    outside the image reads as zero."""
     b, c, h, w = images.shape
-    k = angles.shape[0]
+    angles = angles.expand(b, -1) if angles.dim() == 1 else angles
+    k = angles.shape[1]
     half = side // 2
     steps = torch.arange(-half, half + 1, device=images.device, dtype=images.dtype)
     dr, dc = torch.meshgrid(steps, steps, indexing="ij")  # (S, S)
-    cos, sin = angles.to(images.dtype).cos()[:, None, None], angles.to(images.dtype).sin()[:, None, None]
+    cos, sin = angles.to(images.dtype).cos()[..., None, None], angles.to(images.dtype).sin()[..., None, None]
     src_r = dr * cos + dc * sin  # R(-angle) applied to (dr, dc) read as (x, y)
-    src_c = -dr * sin + dc * cos  # (K, S, S)
+    src_c = -dr * sin + dc * cos  # (B, K, S, S)
     rows = centre_rc[:, 0, None, None, None].to(images.dtype) + src_r  # (B, K, S, S)
     cols = centre_rc[:, 1, None, None, None].to(images.dtype) + src_c
     grid = torch.stack([(cols + 0.5) / w * 2 - 1, (rows + 0.5) / h * 2 - 1], dim=-1)  # x = col, y = row
@@ -84,13 +86,29 @@ class RotatedCropTurn(nn.Module):
         self.key = _encoder(4, width)
         self.scale = nn.Parameter(torch.tensor(1.0 / math.sqrt(width * side)))
 
-    def forward(self, obs: torch.Tensor, goal: torch.Tensor, pick_rc: torch.Tensor, place_rc: torch.Tensor):
-        """obs, goal: top views (B, 3, H, W) in [-1, 1]; pick_rc, place_rc: (B, 2) continuous pixels."""
+    def forward(self, obs: torch.Tensor, goal: torch.Tensor, pick_rc: torch.Tensor, place_rc: torch.Tensor,
+                goal_turn: torch.Tensor | None = None):
+        """obs, goal: top views (B, 3, H, W) in [-1, 1]; pick_rc, place_rc: (B, 2) continuous
+        pixels; `goal_turn` (B,) radians turns the subgoal's crop (training: a turn the data
+        never showed, which adds to the target)."""
         b, k, s = obs.shape[0], self.angles.shape[0], self.side
         changed = rgb_changed(obs, goal, levels_per_unit=127.5)[:, None].to(obs.dtype)
         q = rotated_crops(torch.cat([obs * changed, changed], dim=1), pick_rc, self.angles, s)  # what left the pick
         q = q.reshape(b * k, 4, s, s)
-        key = rotated_crops(torch.cat([goal * changed, changed], dim=1), place_rc, self.angles[:1] * 0, s)[:, 0]
+        goal_turn = torch.zeros(b, device=obs.device) if goal_turn is None else goal_turn
+        key = rotated_crops(torch.cat([goal * changed, changed], dim=1), place_rc, goal_turn[:, None], s)[:, 0]
         fq = self.query(q * self.mask).reshape(b, k, -1, s, s) * self.mask
         fk = self.key(key * self.mask) * self.mask
         return self.scale * (fq * fk[:, None]).sum(dim=(2, 3, 4))
+
+
+def refined_bin(logits: torch.Tensor) -> torch.Tensor:
+    """The continuous bin (B,) of the peak of circular logits (B, K): the argmax moved by the
+    vertex of the parabola through it and its two neighbours (at most half a bin)."""
+    k = logits.shape[1]
+    best = logits.argmax(dim=1)
+    at = lambda i: logits.gather(1, (i % k)[:, None])[:, 0]
+    left, mid, right = at(best - 1), at(best), at(best + 1)
+    curvature = left - 2 * mid + right
+    offset = torch.where(curvature < 0, 0.5 * (left - right) / curvature.clamp(max=-1e-12), torch.zeros_like(mid))
+    return best.to(logits.dtype) + offset.clamp(-0.5, 0.5)

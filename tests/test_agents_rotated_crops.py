@@ -10,7 +10,7 @@ import torch
 
 from agents.config import LowLevelConfig
 from agents.low_level import LowLevelPolicy
-from agents.rotated_crops import crop_pixels, disc_mask, rotated_crops
+from agents.rotated_crops import crop_pixels, disc_mask, refined_bin, rotated_crops
 from cotd_maniskill.top_view import pixel_to_table, table_to_pixel, top_metres_per_pixel, workspace_pixel_mask
 
 
@@ -60,6 +60,27 @@ def test_the_observation_crop_turned_by_the_objects_turn_matches_the_subgoal_cro
     ssd = (((query - key) * disc_mask(side)) ** 2).sum(dim=(1, 2, 3))
     best = angles[ssd.argmin()].item()
     assert abs(math.remainder(best - turn, 2 * math.pi)) < math.radians(5.1), (math.degrees(best), turn_deg)
+
+
+def test_refined_bin_finds_a_smooth_peak_between_bins_and_across_the_wrap():
+    k = 36
+    bins = torch.arange(k, dtype=torch.float64)
+    for peak in (3.3, 17.0, 35.6, 0.2):  # 35.6: its neighbour across the wrap is bin 0
+        gap = torch.remainder(bins - peak + k / 2, k) - k / 2
+        logits = -0.1 * gap[None] ** 2  # a parabola: its vertex exactly
+        got = refined_bin(logits).item()
+        assert abs(math.remainder(got - peak, k)) < 1e-6, (got, peak)
+    flat = torch.zeros(1, k)
+    assert refined_bin(flat).item() == 0.0  # no curvature: the argmax itself
+
+
+def test_per_sample_angles_turn_each_crop_by_its_own():
+    image = torch.randn(2, 3, 16, 16)
+    centre = torch.tensor([[7.0, 8.0], [8.0, 7.0]])
+    angles = torch.tensor([[0.3], [1.2]])
+    both = rotated_crops(image, centre, angles, 5)
+    for i in range(2):
+        assert torch.allclose(both[i], rotated_crops(image[i:i + 1], centre[i:i + 1], angles[i], 5)[0])
 
 
 def test_crop_side_is_odd_and_reaches_the_radius():

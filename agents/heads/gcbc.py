@@ -24,7 +24,7 @@ from agents.config import LowLevelConfig
 from agents.heads import HEADS
 from agents.low_level_encoders import VectorFeature, mlp
 from agents.normalizer import ActionNormalizer
-from agents.rotated_crops import RotatedCropTurn, crop_pixels
+from agents.rotated_crops import RotatedCropTurn, crop_pixels, refined_bin
 from agents.top_view_maps import MapOutput, TopViewMaps, refined_argmax, sample_features
 
 
@@ -89,25 +89,37 @@ class MapGCBC(nn.Module):
         else:
             self.turn_yaw = mlp([2 * c, cfg.mlp_hidden, cfg.yaw_bins])
 
-    def _yaw_logits(self, out: MapOutput, pick_rc, place_rc):
+    def _yaw_logits(self, out: MapOutput, pick_rc, place_rc, goal_turn=None):
         at = sample_features(out.features, self.maps.grid, torch.stack([pick_rc, place_rc], dim=1))  # (B, 2, C)
         if self.cfg.turn == "rotated-crops":
-            return self.grasp_yaw(at[:, 0]), self.turn_yaw(out.obs_top, out.goal_top, pick_rc, place_rc)
+            return self.grasp_yaw(at[:, 0]), self.turn_yaw(out.obs_top, out.goal_top, pick_rc, place_rc, goal_turn)
         return self.grasp_yaw(at[:, 0]), self.turn_yaw(at.flatten(1))
+
+    def _random_goal_turns(self, n: int, device, generator=None) -> torch.Tensor:
+        """(n,) bin angles, each nonzero for a `turn_augment` share of the samples."""
+        u = torch.rand(n, generator=generator).to(device)
+        bins = torch.randint(0, self.cfg.yaw_bins, (n,), generator=generator).to(device)
+        return torch.where(u < self.cfg.turn_augment, self.turn_bins.angle(bins), torch.zeros(n, device=device))
 
     def loss(self, obs_rgb, goal_rgb, end_effector, action, normalizer: ActionNormalizer = None, generator=None):
         out, action, pick_rc, place_rc, map_loss, info = self.maps.training_forward(obs_rgb, goal_rgb, end_effector,
                                                                                      action, generator)
-        grasp_logits, turn_logits = self._yaw_logits(out, pick_rc, place_rc)
+        goal_turn = None
+        if self.training and self.cfg.turn == "rotated-crops" and self.cfg.turn_augment > 0:
+            goal_turn = self._random_goal_turns(len(action), action.device, generator)
+        grasp_logits, turn_logits = self._yaw_logits(out, pick_rc, place_rc, goal_turn)
         yaw0, yaw1 = action[:, 2], action[:, 5]
         grasp_target = self.grasp_bins.index(yaw0)
-        turn_target = self.turn_bins.index(wrap_angle(yaw1 - yaw0))
-        yaw_loss = F.cross_entropy(grasp_logits, grasp_target) + F.cross_entropy(turn_logits, turn_target)
+        turn = wrap_angle(yaw1 - yaw0 + (0 if goal_turn is None else goal_turn))
+        turn_target = self.turn_bins.index(turn)
+        turn_loss = F.cross_entropy(turn_logits, turn_target)
+        yaw_loss = F.cross_entropy(grasp_logits, grasp_target) + turn_loss
         loss = map_loss + self.cfg.yaw_loss_weight * yaw_loss
         with torch.no_grad():
-            turn = self.turn_bins.angle(turn_logits.argmax(dim=1))
-            turn_deg = wrap_angle(turn - wrap_angle(yaw1 - yaw0)).abs().mean().item() * 180 / math.pi
-        return loss, {"loss": loss.item(), **info, "yaw_loss": yaw_loss.item(), "turn_deg": turn_deg}
+            got = self.turn_bins.angle(turn_logits.argmax(dim=1))
+            turn_deg = wrap_angle(got - turn).abs().mean().item() * 180 / math.pi
+        return loss, {"loss": loss.item(), **info, "yaw_loss": yaw_loss.item(), "turn_loss": turn_loss.item(),
+                                  "turn_deg": turn_deg}
 
     def act(self, obs_rgb, goal_rgb, end_effector, normalizer: ActionNormalizer = None, generator=None):
         grid = self.maps.grid
@@ -115,7 +127,11 @@ class MapGCBC(nn.Module):
         place_rc = refined_argmax(out.place_logits)
         grasp_logits, turn_logits = self._yaw_logits(out, out.pick_rc, place_rc)
         yaw0 = self.grasp_bins.angle(grasp_logits.argmax(dim=1))
-        yaw1 = wrap_angle(yaw0 + self.turn_bins.angle(turn_logits.argmax(dim=1)))
+        if self.cfg.turn == "rotated-crops":  # matching scores vary smoothly with the angle: refine the peak
+            turn = refined_bin(turn_logits) * (self.turn_bins.period / self.turn_bins.bins)
+        else:
+            turn = self.turn_bins.angle(turn_logits.argmax(dim=1))
+        yaw1 = wrap_angle(yaw0 + turn)
         p0, p1 = grid.to_table(out.pick_rc), grid.to_table(place_rc)
         return torch.cat([p0, yaw0[:, None], p1, yaw1[:, None]], dim=1)
 
