@@ -181,9 +181,10 @@ def test_gato_and_flamingo_are_vima_with_other_observation_tokens(fit, dataset, 
 
 
 def test_the_project_map_head_as_vimas_action_decoder(fit, dataset, full, batch, tmp_path):
-    policy = make_policy(dataset, **{"vima.action_decoder": "maps"})
+    policy = make_policy(dataset, **{"vima.action_decoder": "maps", "low_level.turn": "rotated-crops"})
     assert policy.decoder.heads is None and policy.action_maps is not None
     assert not policy.action_maps.cfg.flip_augment  # the query could not follow a flipped image
+    assert policy.action_maps.cfg.turn == "bins"  # no subgoal image to match a turn against
     module = policy.set_stage("policy")
     assert {id(p) for p in policy.action_maps.parameters()} <= {id(p) for p in module.parameters()}
     history, info = fit(policy, batch, "policy", 40)

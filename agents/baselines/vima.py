@@ -245,7 +245,9 @@ class VIMAPolicy(CoTDiffusionPolicy):
         self.resampler = Resampler(cfg.vima) if cfg.vima.observation == "resampled" else None
         self.action_maps = None
         if cfg.vima.action_decoder == "maps":  # the low-level head's maps, conditioned on the query
-            maps_cfg = replace(cfg.low_level, flip_augment=False, reverse_augment=False, colour_augment=False)
+            # no subgoal image to match the turn against: the turn is read as bins
+            maps_cfg = replace(cfg.low_level, flip_augment=False, reverse_augment=False, colour_augment=False,
+                               turn="bins")
             self.action_maps = MapGCBC(maps_cfg, ConditionedTopViewMaps(maps_cfg, cfg.vima.embed_dim))
 
     @property
