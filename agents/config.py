@@ -31,7 +31,8 @@ and predicts x_0 (`planner.prediction_type="sample"`); cpu-small's planner also 
 convolution at zero (`zero_init_output`), weighs the changed pixels (`change_weight=100`) and
 trains at lr 1e-3, batch 8, its change weight falling from 100 to 2 over the stage
 (`change_weight_end`); the low-level heads read dense maps over the top view
-(`low_level.encoder="top-view-maps"`); a grounding module gives the planner maps of what moves
+(`low_level.encoder="top-view-maps"`), cpu-small's `gcbc` matching rotated crops for the
+object's turn (`low_level.turn="rotated-crops"`); a grounding module gives the planner maps of what moves
 next and where (`grounding.enabled`, `planner.grounding_maps`) and the closed loop its done
 signal (`inference.done_from="grounding"`); cpu-small's object encoder adds Fourier features of
 the bounding boxes (`object_encoder.bbox_fourier_bands=6`) and samples with DPM-Solver++ in 5
