@@ -9,8 +9,10 @@ is turned by every candidate angle and compared with the subgoal's crop around t
     logit_k = < phi_q(turn_k(crop of x at the pick)), phi_k(crop of g at the place) >
 
 so the network only has to learn features that tell an object's orientation apart; which angle
-matches is geometry. Trained on turns near 0 (every other angle is then a negative), it scores a
-90 degree turn it never saw as well as one it did. Both crops show only the pixels that changed
+matches is geometry. Trained on turns near 0, every other angle is a negative, and the query
+encoder sees the object at every turn; `MapGCBC` also turns the subgoal's crop of a share of the
+samples by a random angle (`LowLevelConfig.turn_augment`), so that the key encoder does too and
+every turn is a target. Both crops show only the pixels that changed
 between x and g (`cotd_maniskill.residual.rgb_changed`, the project's one rule), with the changed
 mask as a fourth channel: what moved is the object, seen in its own colours at both ends, while
 what stayed (a container's walls around it, which turn with the crop but not in the scene, and
