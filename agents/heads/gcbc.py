@@ -9,7 +9,7 @@
   the full circle, classified from the features at both pixels (`cfg.turn` "bins") or by
   matching the observation's crop at the pick, turned by each bin's angle, with the subgoal's
   crop at the place ("rotated-crops", `agents.rotated_crops`). Acting: the refined argmax of
-  each map, the argmax bin of each yaw.
+  each map, the argmax bin of each yaw (the rotated-crops turn refined between bins).
 """
 
 from __future__ import annotations
@@ -119,7 +119,7 @@ class MapGCBC(nn.Module):
             got = self.turn_bins.angle(turn_logits.argmax(dim=1))
             turn_deg = wrap_angle(got - turn).abs().mean().item() * 180 / math.pi
         return loss, {"loss": loss.item(), **info, "yaw_loss": yaw_loss.item(), "turn_loss": turn_loss.item(),
-                                  "turn_deg": turn_deg}
+                      "turn_deg": turn_deg}
 
     def act(self, obs_rgb, goal_rgb, end_effector, normalizer: ActionNormalizer = None, generator=None):
         grid = self.maps.grid
