@@ -141,3 +141,14 @@ def test_rotated_crops_read_turns_never_demonstrated_where_bins_cannot():
               for turn in ("bins", "rotated-crops")}
     assert np.mean(errors["bins"] < 20) <= 0.1, errors["bins"]
     assert np.mean(errors["rotated-crops"] < 20) >= 0.6, errors["rotated-crops"]
+
+
+def test_cpu_small_reads_rotated_crops_and_older_checkpoints_load_as_bins():
+    cfg = LowLevelConfig.from_preset("cpu-small")
+    assert cfg.turn == "rotated-crops"
+    saved = cfg.to_dict()
+    for key in ("turn", "turn_crop_m", "turn_augment"):  # a checkpoint saved before the field existed
+        saved.pop(key)
+    assert LowLevelConfig.from_dict(saved).turn == "bins"
+    with pytest.raises(ValueError, match=r"turn must be one of \('bins', 'rotated-crops'\)"):
+        LowLevelConfig.from_preset("cpu-small", turn="transporter")
