@@ -128,7 +128,7 @@ class MapGCBC(nn.Module):
         grasp_logits, turn_logits = self._yaw_logits(out, out.pick_rc, place_rc)
         yaw0 = self.grasp_bins.angle(grasp_logits.argmax(dim=1))
         if self.cfg.turn == "rotated-crops":  # matching scores vary smoothly with the angle: refine the peak
-            turn = refined_bin(turn_logits) * (self.turn_bins.period / self.turn_bins.bins)
+            turn = self.turn_bins.angle(refined_bin(turn_logits))
         else:
             turn = self.turn_bins.angle(turn_logits.argmax(dim=1))
         yaw1 = wrap_angle(yaw0 + turn)
