@@ -590,7 +590,8 @@ class LowLevelConfig(ConfigBase):
     - "top-view-maps" (the CPU presets; `agents.top_view_maps`): a U-Net of `map_channels` over
       the top views (`top_view_index` in the data's views) gives pick and place maps over the
       pixels of `workspace` (x_min, x_max, y_min, y_max; pixels map to the table through the top
-      camera's geometry); `gcbc` reads `yaw_bins` yaw bins at the chosen pixels (loss weight
+      camera's geometry), `map_size` px square (None: `image_size`; a smaller size that divides
+      it reads the top view averaged down, while the turn's crops keep the rendered pixels); `gcbc` reads `yaw_bins` yaw bins at the chosen pixels (loss weight
       `yaw_loss_weight`): the grasp yaw from the features at the pick, the object's turn as
       `turn` says, "bins" (classified from the features at pick and place: only turns the
       training set showed are ever predicted) or "rotated-crops" (`agents.rotated_crops`: the
@@ -618,6 +619,7 @@ class LowLevelConfig(ConfigBase):
     conv_channels: tuple[int, ...] = (32, 64, 64)
     keypoints: int = 16
     map_channels: tuple[int, ...] = (32, 64, 128)
+    map_size: int | None = None  # None: image_size
     top_view_index: int = 1
     workspace: tuple[float, ...] = DEFAULT_WORKSPACE
     yaw_bins: int = 36
@@ -669,8 +671,12 @@ class LowLevelConfig(ConfigBase):
             if not 0 <= self.top_view_index < self.num_views:
                 self._fail("top_view_index", f"must index one of the {self.num_views} views (top-view-maps reads the "
                                              f"top view), got {self.top_view_index}")
-            if self.image_size % 2 ** (len(self.map_channels) - 1):
-                self._fail("map_channels", f"{len(self.map_channels)} levels halve image_size {self.image_size} "
+            if self.map_size is not None and (self.map_size <= 0 or self.image_size % self.map_size):
+                self._fail("map_size", f"must divide image_size {self.image_size} (the maps average the top view "
+                                       f"down to it), got {self.map_size!r}")
+            size = self.map_size or self.image_size
+            if size % 2 ** (len(self.map_channels) - 1):
+                self._fail("map_channels", f"{len(self.map_channels)} levels halve the map size {size} "
                                            f"{len(self.map_channels) - 1} times: it must divide by "
                                            f"{2 ** (len(self.map_channels) - 1)}")
         if len(self.workspace) != 4 or not (self.workspace[0] < self.workspace[1] and self.workspace[2] < self.workspace[3]):

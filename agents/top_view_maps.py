@@ -75,11 +75,12 @@ class TopViewUNet(nn.Module):
 
 class TopViewGrid(nn.Module):
     """The top view's pixel <-> table map of a head (`cotd_maniskill.top_view`) and its workspace
-    mask, for the head's image size and workspace (both saved in its config)."""
+    mask, for a square top view of `size` px (default the head's image size) and the head's
+    workspace (both saved in its config)."""
 
-    def __init__(self, cfg: LowLevelConfig):
+    def __init__(self, cfg: LowLevelConfig, size: int | None = None):
         super().__init__()
-        self.size = cfg.image_size
+        self.size = cfg.image_size if size is None else size
         x_min, x_max, y_min, y_max = cfg.workspace
         self.workspace = Workspace(x_min, x_max, y_min, y_max)
         mask = workspace_pixel_mask(self.size, self.size, self.workspace)
@@ -236,18 +237,23 @@ class MapOutput:
     pick_logits: torch.Tensor  # (B, H, W), masked
     pick_rc: torch.Tensor  # (B, 2) the pick the place stream was given (demonstrated or predicted)
     place_logits: torch.Tensor  # (B, H, W), masked
-    obs_top: torch.Tensor  # (B, 3, H, W) the top view of x the maps read, in [-1, 1]
+    obs_top: torch.Tensor  # (B, 3, S, S) the top view of x as rendered (image_size), in [-1, 1]
     goal_top: torch.Tensor | None  # the same of the subgoal (None where the goal is a vector)
 
 
 class TopViewMaps(nn.Module):
     """The Goal-Stack FCN and its pick and place streams (see the module docstring); `image_planes`
-    is what the U-Net reads besides the end-effector planes (9: x, g and g - x)."""
+    is what the U-Net reads besides the end-effector planes (9: x, g and g - x). The maps are
+    `cfg.map_size` px square: the rendered top view (`cfg.image_size`) averaged down to it where
+    the two differ, so a head can read its maps at a coarse size (which generalises to unseen
+    textures) and the crops of `agents.rotated_crops` at the rendered one (`image_grid`)."""
 
     def __init__(self, cfg: LowLevelConfig, image_planes: int = 9):
         super().__init__()
         self.cfg = cfg
-        self.grid = TopViewGrid(cfg)
+        self.map_size = cfg.map_size or cfg.image_size
+        self.grid = TopViewGrid(cfg, self.map_size)
+        self.image_grid = TopViewGrid(cfg, cfg.image_size)
         width = cfg.map_channels[0]
         self.unet = TopViewUNet(image_planes + cfg.num_end_effectors, cfg.map_channels)
         self.pick = nn.Conv2d(width, 1, 1)
@@ -264,14 +270,23 @@ class TopViewMaps(nn.Module):
         """(B, V, 3, H, W) uint8 views -> the top one (B, 3, H, W) in [-1, 1]."""
         return rgb[:, self.cfg.top_view_index].float() / 127.5 - 1.0
 
+    def at_map_size(self, top: torch.Tensor) -> torch.Tensor:
+        """A top view (B, C, S, S) at the rendered size -> (B, C, map_size, map_size), area-averaged."""
+        return top if self.map_size == top.shape[-1] else F.interpolate(top, size=self.map_size, mode="area")
+
+    def image_pixels(self, rc: torch.Tensor) -> torch.Tensor:
+        """Continuous map pixels (..., 2) -> the rendered top view's pixels of the same table point:
+        the top view is a scaled copy of the table, (row + 0.5) / size fixed (`cotd_maniskill.top_view`)."""
+        return rc if self.map_size == self.cfg.image_size else (rc + 0.5) * (self.cfg.image_size / self.map_size) - 0.5
+
     def encode(self, obs_rgb: torch.Tensor, goal_rgb: torch.Tensor, end_effector: torch.Tensor) -> torch.Tensor:
         check_images(self.cfg, obs_rgb=obs_rgb, goal_rgb=goal_rgb)
-        obs, goal = self.top_view(obs_rgb), self.top_view(goal_rgb)
+        obs, goal = self.at_map_size(self.top_view(obs_rgb)), self.at_map_size(self.top_view(goal_rgb))
         return self.unet(torch.cat([obs, goal, goal - obs, self.end_effector_planes(end_effector, obs)], dim=1))
 
     def end_effector_planes(self, end_effector: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
         end_effector = check_end_effector(end_effector.to(like.device), like.shape[0], self.cfg.num_end_effectors)
-        size = self.cfg.image_size
+        size = self.map_size
         planes = F.one_hot(end_effector, self.cfg.num_end_effectors).to(like.dtype)[:, :, None, None]
         return planes.expand(-1, -1, size, size)
 
@@ -281,7 +296,7 @@ class TopViewMaps(nn.Module):
     def place_logits(self, features: torch.Tensor, pick_rc: torch.Tensor) -> torch.Tensor:
         at_pick = sample_features(features, self.grid, pick_rc[:, None])[:, 0]  # (B, C)
         x = torch.cat([features, features * at_pick[:, :, None, None],
-                       gaussian_at(pick_rc, self.cfg.image_size).to(features.dtype)], dim=1)
+                       gaussian_at(pick_rc, self.map_size).to(features.dtype)], dim=1)
         return self._masked(self.place(x)[:, 0])
 
     def forward(self, obs_rgb, goal_rgb, end_effector, pick_rc: torch.Tensor | None = None) -> MapOutput:
@@ -312,7 +327,7 @@ class TopViewMaps(nn.Module):
 
     def loss(self, out: MapOutput, pick_rc: torch.Tensor, place_rc: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
         """Cross-entropy of both maps against the demonstrated pixels, and the argmax errors (cm)."""
-        size = self.cfg.image_size
+        size = self.map_size
         pick_loss = soft_cross_entropy(out.pick_logits.flatten(1), bilinear_target(pick_rc, size))
         place_loss = soft_cross_entropy(out.place_logits.flatten(1), bilinear_target(place_rc, size))
         with torch.no_grad():
@@ -340,7 +355,7 @@ class ConditionedTopViewMaps(TopViewMaps):
 
     def encode(self, obs_rgb: torch.Tensor, cond: torch.Tensor, end_effector: torch.Tensor) -> torch.Tensor:
         check_images(self.cfg, obs_rgb=obs_rgb)
-        obs = self.top_view(obs_rgb)
+        obs = self.at_map_size(self.top_view(obs_rgb))
         features = self.unet(torch.cat([obs, self.end_effector_planes(end_effector, obs)], dim=1))
         gamma, beta = self.film(cond.to(features.dtype)).chunk(2, dim=1)
         return features * (1 + gamma[:, :, None, None]) + beta[:, :, None, None]

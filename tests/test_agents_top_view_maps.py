@@ -13,8 +13,9 @@ import torch
 from agents.config import DEFAULT_WORKSPACE, LowLevelConfig
 from agents.heads import HEADS
 from agents.low_level import LowLevelPolicy
+from agents.rotated_crops import crop_pixels
 from agents.top_view_maps import bilinear_target, refined_argmax
-from cotd_maniskill.top_view import pixel_to_table, table_to_pixel, workspace_pixel_mask
+from cotd_maniskill.top_view import pixel_to_table, table_to_pixel, top_metres_per_pixel, workspace_pixel_mask
 from cotd_maniskill.workspace import WORKSPACE
 
 SIZES = (32, 64, 128)
@@ -211,6 +212,35 @@ def test_map_head_save_load_gives_identical_actions(tmp_path, head):
     ee = torch.zeros(6, dtype=torch.long)
     acts = [m.act(prev, cur, ee, generator=torch.Generator().manual_seed(0)) for m in (policy, loaded)]
     assert torch.equal(acts[0], acts[1])
+
+
+def test_maps_at_a_coarser_size_read_the_view_averaged_down_and_crop_it_as_rendered():
+    """`map_size` below `image_size`: the maps are those of the view averaged down (a 64 px view
+    that is a 32 px one with each pixel doubled gives the 32 px head's maps, same weights), a
+    map pixel names the same table point in the rendered view, and the turn's crops are cut at
+    the rendered resolution."""
+    torch.manual_seed(0)
+    coarse = LowLevelPolicy(config("gcbc+rotated-crops")).eval()
+    fine_cfg = config("gcbc+rotated-crops", image_size=64, map_size=32)
+    fine = LowLevelPolicy(fine_cfg).eval()
+    fine.head.maps.load_state_dict(coarse.head.maps.state_dict())
+    g = torch.Generator().manual_seed(0)
+    obs, goal = (torch.randint(0, 256, (3, 2, 3, 32, 32), dtype=torch.uint8, generator=g) for _ in range(2))
+    doubled = lambda x: x.repeat_interleave(2, dim=-1).repeat_interleave(2, dim=-2)
+    ee = torch.tensor([0, 1, 0])
+    with torch.no_grad():
+        want, got = coarse.head.maps(obs, goal, ee), fine.head.maps(doubled(obs), doubled(goal), ee)
+    assert got.pick_logits.shape == (3, 32, 32) and got.obs_top.shape[-2:] == (64, 64)
+    assert torch.allclose(got.pick_logits, want.pick_logits, atol=1e-5)
+    assert torch.allclose(got.place_logits, want.place_logits, atol=1e-5)
+    xy = torch.tensor([[-0.21, 0.13], [0.05, -0.27], [-0.1, 0.0]], dtype=torch.float64)
+    assert torch.allclose(fine.head.maps.image_pixels(table_to_pixel(xy, 32)), table_to_pixel(xy, 64))
+    assert fine.head.turn_yaw.side == crop_pixels(fine_cfg.turn_crop_m, top_metres_per_pixel(64))
+    assert fine.head.turn_yaw.side > coarse.head.turn_yaw.side
+    action = fine.act(doubled(obs), doubled(goal), ee, generator=torch.Generator().manual_seed(0))
+    assert action.shape == (3, 6) and torch.isfinite(action).all()
+    with pytest.raises(ValueError, match=r"map_size must divide image_size 64"):
+        config("gcbc", image_size=64, map_size=24)
 
 
 def test_images_of_another_resolution_or_view_count_are_refused_naming_both():

@@ -85,14 +85,16 @@ class MapGCBC(nn.Module):
                 raise ValueError("low_level.turn='rotated-crops' matches crops of the subgoal image; these maps "
                                  "are conditioned on a vector: use turn='bins'")
             angles = self.turn_bins.angle(torch.arange(cfg.yaw_bins))
-            self.turn_yaw = RotatedCropTurn(angles, crop_pixels(cfg.turn_crop_m, self.maps.grid.metres_per_pixel()))
+            # crops are cut from the top view as rendered, which may be finer than the maps
+            self.turn_yaw = RotatedCropTurn(angles, crop_pixels(cfg.turn_crop_m, self.maps.image_grid.metres_per_pixel()))
         else:
             self.turn_yaw = mlp([2 * c, cfg.mlp_hidden, cfg.yaw_bins])
 
     def _yaw_logits(self, out: MapOutput, pick_rc, place_rc, goal_turn=None):
         at = sample_features(out.features, self.maps.grid, torch.stack([pick_rc, place_rc], dim=1))  # (B, 2, C)
         if self.cfg.turn == "rotated-crops":
-            return self.grasp_yaw(at[:, 0]), self.turn_yaw(out.obs_top, out.goal_top, pick_rc, place_rc, goal_turn)
+            pick_px, place_px = self.maps.image_pixels(pick_rc), self.maps.image_pixels(place_rc)
+            return self.grasp_yaw(at[:, 0]), self.turn_yaw(out.obs_top, out.goal_top, pick_px, place_px, goal_turn)
         return self.grasp_yaw(at[:, 0]), self.turn_yaw(at.flatten(1))
 
     def _random_goal_turns(self, n: int, device, generator=None) -> torch.Tensor:
