@@ -600,7 +600,8 @@ class LowLevelConfig(ConfigBase):
       demonstrated is read as well as one that was; in training the subgoal's crop of a
       `turn_augment` share of the samples is turned by a random bin, so that every turn is
       trained); `dp` samples the features at its noisy action and trains the maps
-      beside its diffusion loss with weight `map_loss_weight`; `flip_augment` trains both on
+      beside its diffusion loss with weight `map_loss_weight` (with `turn` "rotated-crops" its
+      yaw1 is the sampled yaw0 plus the turn matched at the sampled pick and place); `flip_augment` trains both on
       samples mirrored at random about the workspace's axes, `reverse_augment` on pick-and-place
       samples played backwards (subgoal and observation, place and pick swapped),
       `colour_augment` on recoloured samples (RGB channels permuted, brightness scaled);

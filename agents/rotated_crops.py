@@ -35,6 +35,27 @@ from torch import nn
 from cotd_maniskill.residual import rgb_changed
 
 
+def wrap_angle(a: torch.Tensor) -> torch.Tensor:
+    """Angles to [-pi, pi)."""
+    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+
+
+class YawBins:
+    """`bins` equal bins around a circle of `period` (2 pi, or pi for a grasp), bin i centred on
+    i * period / bins, so that no turn and quarter turns fall on a centre: the index of an angle,
+    the angle of a (possibly fractional) bin (in [-period / 2, period / 2))."""
+
+    def __init__(self, bins: int, period: float):
+        self.bins, self.period = bins, period
+
+    def index(self, angle: torch.Tensor) -> torch.Tensor:
+        return torch.round(angle / (self.period / self.bins)).long().remainder(self.bins)
+
+    def angle(self, index: torch.Tensor) -> torch.Tensor:
+        a = index.to(torch.float32) * (self.period / self.bins)
+        return torch.remainder(a + self.period / 2, self.period) - self.period / 2
+
+
 def crop_pixels(radius_m: float, metres_per_pixel: float) -> int:
     """The odd side (pixels) of a crop reaching `radius_m` from its centre pixel."""
     return 2 * max(1, math.ceil(radius_m / metres_per_pixel)) + 1
@@ -114,3 +135,45 @@ def refined_bin(logits: torch.Tensor) -> torch.Tensor:
     curvature = left - 2 * mid + right
     offset = torch.where(curvature < 0, 0.5 * (left - right) / curvature.clamp(max=-1e-12), torch.zeros_like(mid))
     return best.to(logits.dtype) + offset.clamp(-0.5, 0.5)
+
+
+class MapTurn(RotatedCropTurn):
+    """The turn reader of a map head (`agents.top_view_maps.TopViewMaps`, both `gcbc` and `dp`
+    with `cfg.turn="rotated-crops"`): `RotatedCropTurn` over `cfg.yaw_bins` bins of the circle,
+    on the maps' top views as rendered (`maps.image_grid`, which may be finer than the maps),
+    crops of radius `cfg.turn_crop_m`; trained by cross-entropy, the subgoal's crop of a
+    `cfg.turn_augment` share of the samples turned by a random bin."""
+
+    def __init__(self, cfg, maps):
+        if not maps.goal_is_image:
+            raise ValueError("low_level.turn='rotated-crops' matches crops of the subgoal image; these maps "
+                             "are conditioned on a vector: use turn='bins'")
+        self.bins = YawBins(cfg.yaw_bins, 2 * math.pi)
+        super().__init__(self.bins.angle(torch.arange(cfg.yaw_bins)),
+                         crop_pixels(cfg.turn_crop_m, maps.image_grid.metres_per_pixel()))
+        self.augment = cfg.turn_augment
+        self.image_pixels = maps.image_pixels
+
+    def logits(self, out, pick_rc: torch.Tensor, place_rc: torch.Tensor, goal_turn: torch.Tensor | None = None):
+        """Turn logits (B, K) for a `MapOutput` at map pixels pick_rc, place_rc (B, 2)."""
+        return self(out.obs_top, out.goal_top, self.image_pixels(pick_rc), self.image_pixels(place_rc), goal_turn)
+
+    def loss(self, out, pick_rc: torch.Tensor, place_rc: torch.Tensor, turn: torch.Tensor, generator=None):
+        """Cross-entropy against the demonstrated turn (B,) radians (plus the random goal turn in
+        training), and the argmax's mean error in degrees."""
+        goal_turn = None
+        if self.training and self.augment > 0:
+            n, device = turn.shape[0], turn.device
+            u = torch.rand(n, generator=generator).to(device)
+            bins = torch.randint(0, self.bins.bins, (n,), generator=generator).to(device)
+            goal_turn = torch.where(u < self.augment, self.bins.angle(bins), torch.zeros(n, device=device))
+            turn = wrap_angle(turn + goal_turn)
+        logits = self.logits(out, pick_rc, place_rc, goal_turn)
+        loss = F.cross_entropy(logits, self.bins.index(turn))
+        with torch.no_grad():
+            degrees = wrap_angle(self.bins.angle(logits.argmax(dim=1)) - turn).abs().mean().item() * 180 / math.pi
+        return loss, degrees
+
+    def read(self, out, pick_rc: torch.Tensor, place_rc: torch.Tensor) -> torch.Tensor:
+        """The turn (B,) radians: matching scores vary smoothly with the angle, so the peak is refined."""
+        return self.bins.angle(refined_bin(self.logits(out, pick_rc, place_rc)))

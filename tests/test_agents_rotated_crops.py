@@ -107,9 +107,9 @@ def turned_ts(n: int, turns_deg, size: int = 32, seed: int = 0):
     return torch.stack(prev), torch.stack(cur), torch.tensor(actions, dtype=torch.float32)
 
 
-def fitted(turn: str, prev, cur, action, steps: int) -> LowLevelPolicy:
+def fitted(turn: str, prev, cur, action, steps: int, head: str = "gcbc") -> LowLevelPolicy:
     torch.manual_seed(0)
-    cfg = LowLevelConfig.from_preset("cpu-tiny", head="gcbc", encoder="top-view-maps", turn=turn, turn_crop_m=0.07, yaw_bins=12,
+    cfg = LowLevelConfig.from_preset("cpu-tiny", head=head, encoder="top-view-maps", turn=turn, turn_crop_m=0.07, yaw_bins=12,
                                      flip_augment=False, reverse_augment=False, colour_augment=False)
     policy = LowLevelPolicy(cfg)
     policy.normalizer.fit(action)
@@ -134,13 +134,17 @@ def turn_errors_deg(policy: LowLevelPolicy, prev, cur, action) -> np.ndarray:
 @pytest.mark.slow  # about a minute; the crops' geometry is checked quickly above, the head's path in test_agents_top_view_maps
 def test_rotated_crops_read_turns_never_demonstrated_where_bins_cannot():
     """Trained on a T moved without a turn (and by a few small ones), tested on turns of 90-180
-    degrees: the bins never predict such a turn, the matched crops mostly do."""
+    degrees: the bins never predict such a turn, the matched crops mostly do, in `gcbc` and in `dp`."""
     prev, cur, action = turned_ts(48, [0, 0, 10, -10])
     test_prev, test_cur, test_action = turned_ts(12, [90, -90, 180, 135], seed=1)
     errors = {turn: turn_errors_deg(fitted(turn, prev, cur, action, steps=120), test_prev, test_cur, test_action)
               for turn in ("bins", "rotated-crops")}
     assert np.mean(errors["bins"] < 20) <= 0.1, errors["bins"]
     assert np.mean(errors["rotated-crops"] < 20) >= 0.6, errors["rotated-crops"]
+    dp = turn_errors_deg(fitted("rotated-crops", prev, cur, action, steps=120, head="dp"), test_prev, test_cur, test_action)
+    # dp's yaw1 is its sampled yaw0 plus the same matched turn, read where its sampled pick and
+    # place are (its maps learn more slowly beside the diffusion loss: 7 of 12 here)
+    assert np.mean(dp < 20) >= 0.5, dp
 
 
 def test_cpu_small_reads_rotated_crops_and_older_checkpoints_load_as_bins():

@@ -83,7 +83,7 @@ def test_bilinear_target_and_refined_argmax_recover_sub_pixel_positions():
 
 # ------------------------------------------------------------------------------ the heads
 def config(head: str, **overrides) -> LowLevelConfig:
-    """`head` is a registered head, or "gcbc+rotated-crops" (gcbc with `turn="rotated-crops"`)."""
+    """`head` is a registered head, or "<head>+rotated-crops" (the head with `turn="rotated-crops"`)."""
     head, _, turn = head.partition("+")
     if turn:
         overrides["turn"] = turn
@@ -91,7 +91,7 @@ def config(head: str, **overrides) -> LowLevelConfig:
 
 
 #: The heads and gcbc turn readers the workspace and save / load tests sweep.
-HEAD_VARIANTS = ["gcbc", "gcbc+rotated-crops", "dp"]
+HEAD_VARIANTS = ["gcbc", "gcbc+rotated-crops", "dp", "dp+rotated-crops"]
 
 
 def moved_squares(n: int, size: int = 32, side: int = 3, seed: int = 0):

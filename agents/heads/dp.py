@@ -12,7 +12,11 @@ clean action) and sampled by DDIM in `cfg.dp_inference_steps` steps.
   denoiser would have to find the pick from features sampled at random places. With
   `dp_prediction_type="sample"` (the CPU presets) the denoiser's clean positions are the maps'
   estimate plus its own correction: an MLP that must first learn to copy its input positions
-  stayed ~4 cm off after 150 steps where the maps were already exact.
+  stayed ~4 cm off after 150 steps where the maps were already exact. With `cfg.turn`
+  "rotated-crops" the object's turn is read as `gcbc` reads it (`agents.rotated_crops.MapTurn`,
+  trained beside the diffusion loss with weight `cfg.yaw_loss_weight`) at the sampled pick and
+  place: yaw1 = the sampled yaw0 + the matched turn, so turns never demonstrated are reached;
+  "bins" keeps the sampled yaw1.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from agents.config import LowLevelConfig
 from agents.heads import HEADS
 from agents.low_level_encoders import VectorFeature, check_end_effector, mlp
 from agents.normalizer import ActionNormalizer
+from agents.rotated_crops import MapTurn, wrap_angle
 from agents.top_view_maps import TopViewMaps, refined_argmax, sample_features
 
 PICK, PLACE = slice(0, 2), slice(3, 5)
@@ -110,6 +115,7 @@ class MapDP(nn.Module):
         # there, end effector, time]
         inputs = out_dim + 2 * c + 4 + 2 * c + cfg.num_end_effectors + cfg.dp_hidden
         self.denoiser = mlp([inputs] + [cfg.dp_hidden] * (cfg.dp_layers - 1) + [out_dim])
+        self.turn = MapTurn(cfg, self.maps) if cfg.turn == "rotated-crops" else None
 
     def _condition(self, out, place_rc, end_effector, normalizer: ActionNormalizer):
         grid = self.maps.grid
@@ -137,15 +143,20 @@ class MapDP(nn.Module):
 
     def loss(self, obs_rgb, goal_rgb, end_effector, action, normalizer: ActionNormalizer, generator=None):
         end_effector = check_end_effector(end_effector.to(obs_rgb.device), obs_rgb.shape[0], self.cfg.num_end_effectors)
-        out, action, _, _, map_loss, info = self.maps.training_forward(obs_rgb, goal_rgb, end_effector, action, generator)
+        out, action, pick_rc, place_rc, map_loss, info = self.maps.training_forward(obs_rgb, goal_rgb, end_effector,
+                                                                                     action, generator)
+        turn_loss, turn_info = 0.0, {}
+        if self.turn is not None:  # at the demonstrated pixels, before the condition replaces the pick
+            turn_loss, turn_deg = self.turn.loss(out, pick_rc, place_rc, wrap_angle(action[:, 5] - action[:, 2]), generator)
+            turn_info = {"turn_loss": turn_loss.item(), "turn_deg": turn_deg}
         # the condition of acting: the maps' own picks and places (the place map was given the
         # demonstrated pick, as when acting it is given its own)
         out.pick_rc = refined_argmax(out.pick_logits)
         condition = self._condition(out, refined_argmax(out.place_logits), end_effector, normalizer)
         diffusion_loss = self.diffusion.loss(self._denoiser(out.features, condition, normalizer),
                                              normalizer.normalize(action), generator)
-        loss = diffusion_loss + self.cfg.map_loss_weight * map_loss
-        return loss, {"loss": loss.item(), "diffusion_loss": diffusion_loss.item(), **info}
+        loss = diffusion_loss + self.cfg.map_loss_weight * map_loss + self.cfg.yaw_loss_weight * turn_loss
+        return loss, {"loss": loss.item(), "diffusion_loss": diffusion_loss.item(), **info, **turn_info}
 
     def act(self, obs_rgb, goal_rgb, end_effector, normalizer: ActionNormalizer, generator=None):
         end_effector = check_end_effector(end_effector.to(obs_rgb.device), obs_rgb.shape[0], self.cfg.num_end_effectors)
@@ -158,6 +169,9 @@ class MapDP(nn.Module):
         # positions stay on the workspace (the normaliser clamps to the data's range, which is on it)
         action[:, PICK] = grid.to_table(grid.to_pixel(action[:, PICK]))
         action[:, PLACE] = grid.to_table(grid.to_pixel(action[:, PLACE]))
+        if self.turn is not None:
+            turn = self.turn.read(out, grid.to_pixel(action[:, PICK]), grid.to_pixel(action[:, PLACE]))
+            action[:, 5] = wrap_angle(action[:, 2] + turn)
         return action
 
 
