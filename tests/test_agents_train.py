@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -328,19 +326,21 @@ def test_bad_inputs_give_clear_errors(demos, tmp_path, monkeypatch):
         run_train(demos, tmp_path / "run2", "--stage", "align", "--steps", 2)
 
 
-def test_cli_runs_every_stage_end_to_end(demos, tmp_path, dataset):
+def test_cli_runs_every_stage_end_to_end(demos, tmp_path, dataset, capsys):
+    """The command's entry point (`agents.train.cli`, what `python -m agents.train` runs) in this
+    process: `python -m agents.train` itself runs in a subprocess in tests/test_agents_bench.py."""
     run = tmp_path / "run"
-    cmd = [sys.executable, "-m", "agents.train", "--data", str(demos), "--out", str(run), "--stage", "all",
-           "--steps", "2", "--batch-size", "2", "--low-level", "dp", "--workers", "1", "--no-progress",
-           "--set", "inference.sampling_steps=2"]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert re.search(r"align: 2 steps.*\nplanner: 2 steps.*\nlow-level: 2 steps", proc.stdout), proc.stdout
+    argv = ["--data", str(demos), "--out", str(run), "--stage", "all", "--steps", "2", "--batch-size", "2",
+            "--low-level", "dp", "--workers", "1", "--no-progress", "--set", "inference.sampling_steps=2"]
+    returncode = train.cli(argv)
+    proc = capsys.readouterr()
+    assert returncode == 0, proc.err[-3000:]
+    assert re.search(r"align: 2 steps.*\nplanner: 2 steps.*\nlow-level: 2 steps", proc.out), proc.out
     records = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert [(r["stage"], r["step"]) for r in records] == [(s, i) for s in ("align", "planner", "low-level")
                                                           for i in (1, 2)]
     assert all(r["step_s"] >= r["data_wait_s"] >= 0 for r in records), records
-    assert re.search(r"agents.train: align: data wait [\d.]+% of step time", proc.stderr), proc.stderr[-3000:]
+    assert re.search(r"agents.train: align: data wait [\d.]+% of step time", proc.err), proc.err[-3000:]
     assert list((run / "tensorboard").glob("events.out.tfevents.*")), "no TensorBoard event file"
     manifest = json.loads((run / "data.json").read_text())
     assert manifest["seeds"] == KeyframeDataset(demos).seeds() and manifest["samples"] == len(dataset)
