@@ -81,15 +81,18 @@ def test_files_summary_and_layout(sweep_dir):
         assert prompt["template"].startswith("Sweep") and set(prompt["assets"]) == set(g["prompt/assets"])
 
 
-def test_maniskill_replay_reproduces_episodes(sweep_dir):
-    """ManiSkill's own replay tool, by env states and by actions, ends every episode in success."""
+def test_maniskill_replay_reproduces_episodes(sweep_dir, capsys):
+    """ManiSkill's own replay tool, by env states and by actions, ends every episode in success.
+    Its `main` runs in this process; the tool as a fresh `python -m` process, which finds the
+    task from the file's env id alone, runs in tests/test_tasks_desk_instruction_chain.py."""
+    from mani_skill.trajectory import replay_trajectory
+
     path = sorted(sweep_dir.glob("*.h5"))[0]
     n = len(json.loads(path.with_suffix(".json").read_text())["episodes"])
     for extra in (["--use-env-states"], []):
-        proc = subprocess.run([sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path",
-                               str(path), *extra], capture_output=True, text=True, cwd=REPO, timeout=300)
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        assert f"{n}/{n}=100.00%" in proc.stdout, proc.stdout[-2000:] + proc.stderr[-2000:]
+        replay_trajectory.main(replay_trajectory.parse_args(["--traj-path", str(path), *extra]))
+        printed = capsys.readouterr()
+        assert f"{n}/{n}=100.00%" in printed.out, printed.out[-2000:] + printed.err[-2000:]
 
 
 def test_same_seed_same_episode_in_any_chunk_and_worker(sweep_dir, tmp_path):
