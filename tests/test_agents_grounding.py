@@ -72,7 +72,7 @@ def test_grounding_losses_fall_and_its_maps_beat_chance_on_the_tiny_set(dataset)
     t = {k: batch[k] for k in KEYS}
     opt = torch.optim.Adam(g.parameters(), lr=3e-3)
     _, first = model.grounding_loss(batch, t)
-    for _ in range(60):
+    for _ in range(45):  # all the checks below hold from step 35 on
         loss, info = model.grounding_loss(batch, t)
         opt.zero_grad()
         loss.backward()

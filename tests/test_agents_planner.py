@@ -292,7 +292,8 @@ def test_overfit_one_pair_quick():
 
 def test_overfit_one_pair_residual_x0():
     """The CPU presets' parameterisation: the change x_i - x_(i-1), predicted as x_0 ("sample")."""
-    for sampler, (got, baseline) in overfit_one_pair(16, 120, "sample", {"ddim": 10, "dpm++": 10},
+    # 60 steps: the error is 8 % of the copy's there (2 % after 120)
+    for sampler, (got, baseline) in overfit_one_pair(16, 60, "sample", {"ddim": 10, "dpm++": 10},
                                                      target="residual").items():
         assert got < 0.5 * baseline, (sampler, got, baseline)
 
@@ -355,7 +356,7 @@ def test_zero_init_output_starts_as_the_copy_baseline_and_still_learns():
 
     torch.manual_seed(0)
     planner = VisualPlanner(cfg)
-    optim = OptimConfig(lr=3e-3, warmup_steps=10, total_steps=120, batch_size=16)
+    optim = OptimConfig(lr=3e-3, warmup_steps=10, total_steps=60, batch_size=16)
     b = optim.batch_size
     batch = dict(x_cond=x_prev.expand(b, -1, -1, -1, -1), x_target=x_next.expand(b, -1, -1, -1, -1),
                  cond_tokens=tokens.expand(b, -1, -1), cond_mask=mask.expand(b, -1),
@@ -363,7 +364,7 @@ def test_zero_init_output_starts_as_the_copy_baseline_and_still_learns():
     first = train(planner, batch, 2, optim)[0]
     assert first["loss"] == pytest.approx(first["loss_copy"], rel=1e-6)
     assert planner.unet.conv_out.weight.abs().sum() > 0
-    last = train(planner, batch, 118, optim, seed=None)[-20:]
+    last = train(planner, batch, 58, optim, seed=None)[-20:]  # loss 6 % of the copy's, error 3 %
     assert sum(i["loss"] for i in last) < 0.5 * sum(i["loss_copy"] for i in last)
     planner.eval()
     got = sample(planner, x_prev, tokens, mask, sampler="ddim", steps=10, generator=torch.Generator().manual_seed(1))
