@@ -11,7 +11,6 @@ import math
 import pytest
 
 from agents import train
-from cotd_maniskill import gen_demos
 from eval import benchmark
 from eval import cli_common as cc
 from eval.policies import PolicyError
@@ -163,14 +162,13 @@ def test_benchmark_loop_check_policies(tmp_path, capsys):
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    """Two tiny runs (training seeds 0 and 1) on 2 SweepWithoutExceeding demonstrations."""
+def runs(tmp_path_factory, sweep_demos):
+    """Two tiny runs (training seeds 0 and 1) on the session's 3 SweepWithoutExceeding
+    demonstrations (seeds 0-2, 32 px; see conftest)."""
     root = tmp_path_factory.mktemp("bench-runs")
-    gen_demos.main(["--task", "constraints", "--size", "1", "--num-episodes", "2", "--obs-res", str(RES),
-                    "--out", str(root / "demos")])
     out = []
     for seed in (0, 1):
-        train.main(["--data", str(root / "demos"), "--out", str(root / f"seed{seed}"), "--preset", "cpu-tiny",
+        train.main(["--data", str(sweep_demos), "--out", str(root / f"seed{seed}"), "--preset", "cpu-tiny",
                     "--stage", "all", "--steps", "2", "--batch-size", "2", "--seed", str(seed), "--no-progress"])
         out.append(root / f"seed{seed}")
     return out
