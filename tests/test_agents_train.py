@@ -143,7 +143,7 @@ def test_each_stage_loss_falls(dataset, batch, stage, head):
     optimizer = make_optimizer(module, policy.cfg.get(f"{STAGE_PART[stage]}.optim"))
     policy.train()
     history = []
-    for _ in range(30):
+    for _ in range(15):  # the loss is at most 26 % of the first there (at most 13 % after 30 steps)
         torch.manual_seed(0)  # the same noise and timesteps every step: the loss follows the weights
         loss, info = policy(batch, stage)
         optimizer.zero_grad()
