@@ -599,7 +599,8 @@ class LowLevelConfig(ConfigBase):
       and matched with the subgoal's crop at the place; equivariant, so a turn never
       demonstrated is read as well as one that was; in training the subgoal's crop of a
       `turn_augment` share of the samples is turned by a random bin, so that every turn is
-      trained); `dp` samples the features at its noisy action and trains the maps
+      trained, and both crop centres are moved by Gaussian noise of `turn_jitter_px` map pixels,
+      as the maps' own picks and places are when acting); `dp` samples the features at its noisy action and trains the maps
       beside its diffusion loss with weight `map_loss_weight` (with `turn` "rotated-crops" its
       yaw1 is the sampled yaw0 plus the turn matched at the sampled pick and place); `flip_augment` trains both on
       samples mirrored at random about the workspace's axes, `reverse_augment` on pick-and-place
@@ -627,6 +628,7 @@ class LowLevelConfig(ConfigBase):
     turn: str = "bins"  # the reader of checkpoints saved before it existed; cpu-small reads rotated crops
     turn_crop_m: float = 0.045
     turn_augment: float = 0.5
+    turn_jitter_px: float = 0.0
     yaw_loss_weight: float = 0.5
     map_loss_weight: float = 1.0
     flip_augment: bool = True
@@ -662,6 +664,8 @@ class LowLevelConfig(ConfigBase):
         self._one_of("turn", TURN_READERS)
         if not 0.0 <= self.turn_augment <= 1.0:
             self._fail("turn_augment", f"must be a share in [0, 1], got {self.turn_augment!r}")
+        if self.turn_jitter_px < 0:
+            self._fail("turn_jitter_px", f"must be >= 0, got {self.turn_jitter_px!r}")
         if not self.conv_channels or not all(c > 0 for c in self.conv_channels):
             self._fail("conv_channels", f"must be positive ints, got {self.conv_channels!r}")
         if self.encoder == "conv-keypoints" and any(c % 8 for c in self.conv_channels):

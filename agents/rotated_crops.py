@@ -142,7 +142,9 @@ class MapTurn(RotatedCropTurn):
     with `cfg.turn="rotated-crops"`): `RotatedCropTurn` over `cfg.yaw_bins` bins of the circle,
     on the maps' top views as rendered (`maps.image_grid`, which may be finer than the maps),
     crops of radius `cfg.turn_crop_m`; trained by cross-entropy, the subgoal's crop of a
-    `cfg.turn_augment` share of the samples turned by a random bin."""
+    `cfg.turn_augment` share of the samples turned by a random bin and both crop centres moved
+    by Gaussian noise of `cfg.turn_jitter_px` map pixels (acting, they are the maps' argmaxes,
+    a fraction of a pixel off, and a crop a pixel off-centre can flip a small object's match)."""
 
     def __init__(self, cfg, maps):
         if not maps.goal_is_image:
@@ -151,7 +153,7 @@ class MapTurn(RotatedCropTurn):
         self.bins = YawBins(cfg.yaw_bins, 2 * math.pi)
         super().__init__(self.bins.angle(torch.arange(cfg.yaw_bins)),
                          crop_pixels(cfg.turn_crop_m, maps.image_grid.metres_per_pixel()))
-        self.augment = cfg.turn_augment
+        self.augment, self.jitter_px = cfg.turn_augment, cfg.turn_jitter_px
         self.image_pixels = maps.image_pixels
 
     def logits(self, out, pick_rc: torch.Tensor, place_rc: torch.Tensor, goal_turn: torch.Tensor | None = None):
@@ -168,6 +170,9 @@ class MapTurn(RotatedCropTurn):
             bins = torch.randint(0, self.bins.bins, (n,), generator=generator).to(device)
             goal_turn = torch.where(u < self.augment, self.bins.angle(bins), torch.zeros(n, device=device))
             turn = wrap_angle(turn + goal_turn)
+        if self.training and self.jitter_px > 0:
+            noise = torch.randn(2, *pick_rc.shape, generator=generator).to(pick_rc) * self.jitter_px
+            pick_rc, place_rc = pick_rc + noise[0], place_rc + noise[1]
         logits = self.logits(out, pick_rc, place_rc, goal_turn)
         loss = F.cross_entropy(logits, self.bins.index(turn))
         with torch.no_grad():

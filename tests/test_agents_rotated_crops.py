@@ -156,3 +156,24 @@ def test_cpu_small_reads_rotated_crops_and_older_checkpoints_load_as_bins():
     assert LowLevelConfig.from_dict(saved).turn == "bins"
     with pytest.raises(ValueError, match=r"turn must be one of \('bins', 'rotated-crops'\)"):
         LowLevelConfig.from_preset("cpu-small", turn="transporter")
+
+
+def test_turn_jitter_moves_the_crop_centres_in_training_only():
+    prev, cur, action = turned_ts(4, [0, 90])
+    losses = {}
+    for jitter in (0.0, 1.0):
+        torch.manual_seed(0)
+        cfg = LowLevelConfig.from_preset("cpu-tiny", head="gcbc", encoder="top-view-maps", turn="rotated-crops",
+                                         turn_augment=0.0, turn_jitter_px=jitter, flip_augment=False,
+                                         reverse_augment=False, colour_augment=False)
+        head = LowLevelPolicy(cfg).head
+        out = head.maps(prev, cur, torch.zeros(4, dtype=torch.long))
+        pick_rc, place_rc = head.maps.grid.to_pixel(action[:, 0:2]), head.maps.grid.to_pixel(action[:, 3:5])
+        turn = action[:, 5] - action[:, 2]
+        for mode in ("train", "eval"):
+            getattr(head, mode)()
+            losses[jitter, mode] = head.turn_yaw.loss(out, pick_rc, place_rc, turn, torch.Generator().manual_seed(0))[0]
+    assert not torch.allclose(losses[1.0, "train"], losses[0.0, "train"])
+    assert torch.allclose(losses[1.0, "eval"], losses[0.0, "eval"])
+    with pytest.raises(ValueError, match="turn_jitter_px must be >= 0"):
+        LowLevelConfig.from_preset("cpu-small", turn_jitter_px=-1.0)
