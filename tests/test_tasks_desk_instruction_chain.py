@@ -240,7 +240,8 @@ def test_maniskill_converts_a_chain_episode_to_ee_control(tmp_path):
     # converted to pd_ee_delta_pose by ManiSkill's own tool: it replays the recorded pd_joint_pos
     # actions step by step in one env and tracks that env's end-effector in another, keeping the
     # conversion only if the tracking env succeeds (the replay by actions alone is
-    # tests/test_gen_demos.py's, on the sweep)
+    # tests/test_gen_demos.py's, on the sweep, which calls the tool's main in its own process; this
+    # one runs it as `python -m`, a fresh process that finds the task from the file's env id alone)
     proc = subprocess.run([sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path",
                            str(path), "-c", "pd_ee_delta_pose", "--save-traj"],
                           capture_output=True, text=True, cwd=REPO, timeout=300)
