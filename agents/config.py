@@ -567,6 +567,8 @@ NORMALIZER_MODES = ("minmax", "meanstd")
 DP_PREDICTION_TYPES = ("epsilon", "sample")
 #: How the map `gcbc` reads the object's turn (`LowLevelConfig.turn`).
 TURN_READERS = ("bins", "rotated-crops")
+#: Where the rotated crops are centred (`LowLevelConfig.turn_centre`).
+TURN_CENTRES = ("pixel", "changed-centroid")
 #: The tabletop workspace (x_min, x_max, y_min, y_max), metres: `cotd_maniskill.workspace.WORKSPACE`
 #: (not imported: configs load without the world's code); a test checks the two agree.
 DEFAULT_WORKSPACE = (-0.30, 0.10, -0.30, 0.30)
@@ -599,8 +601,9 @@ class LowLevelConfig(ConfigBase):
       and matched with the subgoal's crop at the place; equivariant, so a turn never
       demonstrated is read as well as one that was; in training the subgoal's crop of a
       `turn_augment` share of the samples is turned by a random bin, so that every turn is
-      trained, and both crop centres are moved by Gaussian noise of `turn_jitter_px` map pixels,
-      as the maps' own picks and places are when acting); `dp` samples the features at its noisy action and trains the maps
+      trained; `turn_centre` "pixel" centres the crops at the pick and place pixels, "changed-centroid"
+      at the centroid of the changed pixels within the crop around them: the object's own centre
+      at both ends, whatever fraction of a pixel the maps' argmax is off); `dp` samples the features at its noisy action and trains the maps
       beside its diffusion loss with weight `map_loss_weight` (with `turn` "rotated-crops" its
       yaw1 is the sampled yaw0 plus the turn matched at the sampled pick and place); `flip_augment` trains both on
       samples mirrored at random about the workspace's axes, `reverse_augment` on pick-and-place
@@ -628,7 +631,7 @@ class LowLevelConfig(ConfigBase):
     turn: str = "bins"  # the reader of checkpoints saved before it existed; cpu-small reads rotated crops
     turn_crop_m: float = 0.045
     turn_augment: float = 0.5
-    turn_jitter_px: float = 0.0
+    turn_centre: str = "pixel"
     yaw_loss_weight: float = 0.5
     map_loss_weight: float = 1.0
     flip_augment: bool = True
@@ -664,8 +667,7 @@ class LowLevelConfig(ConfigBase):
         self._one_of("turn", TURN_READERS)
         if not 0.0 <= self.turn_augment <= 1.0:
             self._fail("turn_augment", f"must be a share in [0, 1], got {self.turn_augment!r}")
-        if self.turn_jitter_px < 0:
-            self._fail("turn_jitter_px", f"must be >= 0, got {self.turn_jitter_px!r}")
+        self._one_of("turn_centre", TURN_CENTRES)
         if not self.conv_channels or not all(c > 0 for c in self.conv_channels):
             self._fail("conv_channels", f"must be positive ints, got {self.conv_channels!r}")
         if self.encoder == "conv-keypoints" and any(c % 8 for c in self.conv_channels):

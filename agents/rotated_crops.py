@@ -100,9 +100,9 @@ class RotatedCropTurn(nn.Module):
     """Turn logits (B, K) over the angles `angles` (K,) by matching the observation's crop at the
     pick, turned by each angle, with the subgoal's crop at the place (see the module docstring)."""
 
-    def __init__(self, angles: torch.Tensor, side: int, width: int = 32):
+    def __init__(self, angles: torch.Tensor, side: int, width: int = 32, centre_on_change: bool = False):
         super().__init__()
-        self.side = side
+        self.side, self.centre_on_change = side, centre_on_change
         self.register_buffer("angles", angles.float(), persistent=False)
         self.register_buffer("mask", disc_mask(side), persistent=False)
         self.query = _encoder(4, width)
@@ -112,10 +112,12 @@ class RotatedCropTurn(nn.Module):
     def forward(self, obs: torch.Tensor, goal: torch.Tensor, pick_rc: torch.Tensor, place_rc: torch.Tensor,
                 goal_turn: torch.Tensor | None = None):
         """obs, goal: top views (B, 3, H, W) in [-1, 1]; pick_rc, place_rc: (B, 2) continuous
-        pixels; `goal_turn` (B,) radians turns the subgoal's crop (training: a turn the data
-        never showed, which adds to the target)."""
+        pixels (moved to `changed_centroid`s with `centre_on_change`); `goal_turn` (B,) radians
+        turns the subgoal's crop (training: a turn the data never showed, which adds to the target)."""
         b, k, s = obs.shape[0], self.angles.shape[0], self.side
         changed = rgb_changed(obs, goal, levels_per_unit=127.5)[:, None].to(obs.dtype)
+        if self.centre_on_change:
+            pick_rc, place_rc = (changed_centroid(changed[:, 0], rc, s // 2) for rc in (pick_rc, place_rc))
         q = rotated_crops(torch.cat([obs * changed, changed], dim=1), pick_rc, self.angles, s)  # what left the pick
         q = q.reshape(b * k, 4, s, s)
         goal_turn = torch.zeros(b, device=obs.device) if goal_turn is None else goal_turn
@@ -123,6 +125,20 @@ class RotatedCropTurn(nn.Module):
         fq = self.query(q * self.mask).reshape(b, k, -1, s, s) * self.mask
         fk = self.key(key * self.mask) * self.mask
         return self.scale * (fq * fk[:, None]).sum(dim=(2, 3, 4))
+
+
+def changed_centroid(changed: torch.Tensor, rc: torch.Tensor, radius: float) -> torch.Tensor:
+    """The centroid (B, 2) of the changed pixels `changed` (B, H, W) within `radius` pixels of
+    `rc` (B, 2): where an object left or appeared, it is the centre of its footprint, a point of
+    the object itself, so both crops turn about the same body point; `rc` where none changed."""
+    h, w = changed.shape[-2:]
+    rows = torch.arange(h, device=rc.device, dtype=rc.dtype)[None, :, None]
+    cols = torch.arange(w, device=rc.device, dtype=rc.dtype)[None, None, :]
+    near = (rows - rc[:, 0, None, None]) ** 2 + (cols - rc[:, 1, None, None]) ** 2 <= radius ** 2
+    weight = changed.to(rc.dtype) * near
+    mass = weight.sum(dim=(1, 2))
+    centre = torch.stack([(weight * rows).sum(dim=(1, 2)), (weight * cols).sum(dim=(1, 2))], dim=1) / mass.clamp_min(1)[:, None]
+    return torch.where(mass[:, None] > 0, centre, rc)
 
 
 def refined_bin(logits: torch.Tensor) -> torch.Tensor:
@@ -142,9 +158,8 @@ class MapTurn(RotatedCropTurn):
     with `cfg.turn="rotated-crops"`): `RotatedCropTurn` over `cfg.yaw_bins` bins of the circle,
     on the maps' top views as rendered (`maps.image_grid`, which may be finer than the maps),
     crops of radius `cfg.turn_crop_m`; trained by cross-entropy, the subgoal's crop of a
-    `cfg.turn_augment` share of the samples turned by a random bin and both crop centres moved
-    by Gaussian noise of `cfg.turn_jitter_px` map pixels (acting, they are the maps' argmaxes,
-    a fraction of a pixel off, and a crop a pixel off-centre can flip a small object's match)."""
+    `cfg.turn_augment` share of the samples turned by a random bin; centred as `cfg.turn_centre`
+    says."""
 
     def __init__(self, cfg, maps):
         if not maps.goal_is_image:
@@ -152,8 +167,9 @@ class MapTurn(RotatedCropTurn):
                              "are conditioned on a vector: use turn='bins'")
         self.bins = YawBins(cfg.yaw_bins, 2 * math.pi)
         super().__init__(self.bins.angle(torch.arange(cfg.yaw_bins)),
-                         crop_pixels(cfg.turn_crop_m, maps.image_grid.metres_per_pixel()))
-        self.augment, self.jitter_px = cfg.turn_augment, cfg.turn_jitter_px
+                         crop_pixels(cfg.turn_crop_m, maps.image_grid.metres_per_pixel()),
+                         centre_on_change=cfg.turn_centre == "changed-centroid")
+        self.augment = cfg.turn_augment
         self.image_pixels = maps.image_pixels
 
     def logits(self, out, pick_rc: torch.Tensor, place_rc: torch.Tensor, goal_turn: torch.Tensor | None = None):
@@ -170,9 +186,6 @@ class MapTurn(RotatedCropTurn):
             bins = torch.randint(0, self.bins.bins, (n,), generator=generator).to(device)
             goal_turn = torch.where(u < self.augment, self.bins.angle(bins), torch.zeros(n, device=device))
             turn = wrap_angle(turn + goal_turn)
-        if self.training and self.jitter_px > 0:
-            noise = torch.randn(2, *pick_rc.shape, generator=generator).to(pick_rc) * self.jitter_px
-            pick_rc, place_rc = pick_rc + noise[0], place_rc + noise[1]
         logits = self.logits(out, pick_rc, place_rc, goal_turn)
         loss = F.cross_entropy(logits, self.bins.index(turn))
         with torch.no_grad():

@@ -10,7 +10,7 @@ import torch
 
 from agents.config import LowLevelConfig
 from agents.low_level import LowLevelPolicy
-from agents.rotated_crops import crop_pixels, disc_mask, refined_bin, rotated_crops
+from agents.rotated_crops import changed_centroid, crop_pixels, disc_mask, refined_bin, rotated_crops
 from cotd_maniskill.top_view import pixel_to_table, table_to_pixel, top_metres_per_pixel, workspace_pixel_mask
 
 
@@ -158,22 +158,38 @@ def test_cpu_small_reads_rotated_crops_and_older_checkpoints_load_as_bins():
         LowLevelConfig.from_preset("cpu-small", turn="transporter")
 
 
-def test_turn_jitter_moves_the_crop_centres_in_training_only():
-    prev, cur, action = turned_ts(4, [0, 90])
-    losses = {}
-    for jitter in (0.0, 1.0):
+def test_changed_centroid_finds_the_footprint_centre_near_the_pixel():
+    changed = torch.zeros(2, 16, 16, dtype=torch.bool)
+    changed[0, 4:7, 8:11] = True  # a 3 x 3 footprint centred on (5, 9)
+    changed[0, 13:16, 0:3] = True  # another change, out of reach
+    rc = torch.tensor([[6.2, 8.1], [5.0, 5.0]])
+    got = changed_centroid(changed, rc, radius=3)
+    assert torch.allclose(got[0], torch.tensor([5.0, 9.0]))
+    assert torch.equal(got[1], rc[1])  # nothing changed near it: the pixel itself
+
+
+def test_crops_centred_on_the_change_read_the_same_turn_a_pixel_off():
+    """With `turn_centre="changed-centroid"` the turn logits do not move when the pick and place
+    pixels move by a fraction of the object (as the maps' argmax does); at the pixels they do.
+    (A move shorter than the crop would merge both footprints into one centroid.)"""
+    moves = [((-0.22, -0.2, 0.3), (0.02, 0.2, 1.9)), ((0.0, 0.22, -1.0), (-0.2, -0.18, 2.5))]
+    as_uint8 = lambda pose: ((draw(32, [pose], arm=0.06) + 1) * 127.5).round().clamp(0, 255).to(torch.uint8)
+    prev = torch.stack([torch.stack([as_uint8(a)] * 2) for a, _ in moves])
+    cur = torch.stack([torch.stack([as_uint8(b)] * 2) for _, b in moves])
+    pick_xy = torch.tensor([a[:2] for a, _ in moves]), torch.tensor([b[:2] for _, b in moves])
+    logits = {}
+    for centre in ("pixel", "changed-centroid"):
         torch.manual_seed(0)
         cfg = LowLevelConfig.from_preset("cpu-tiny", head="gcbc", encoder="top-view-maps", turn="rotated-crops",
-                                         turn_augment=0.0, turn_jitter_px=jitter, flip_augment=False,
-                                         reverse_augment=False, colour_augment=False)
-        head = LowLevelPolicy(cfg).head
-        out = head.maps(prev, cur, torch.zeros(4, dtype=torch.long))
-        pick_rc, place_rc = head.maps.grid.to_pixel(action[:, 0:2]), head.maps.grid.to_pixel(action[:, 3:5])
-        turn = action[:, 5] - action[:, 2]
-        for mode in ("train", "eval"):
-            getattr(head, mode)()
-            losses[jitter, mode] = head.turn_yaw.loss(out, pick_rc, place_rc, turn, torch.Generator().manual_seed(0))[0]
-    assert not torch.allclose(losses[1.0, "train"], losses[0.0, "train"])
-    assert torch.allclose(losses[1.0, "eval"], losses[0.0, "eval"])
-    with pytest.raises(ValueError, match="turn_jitter_px must be >= 0"):
-        LowLevelConfig.from_preset("cpu-small", turn_jitter_px=-1.0)
+                                         turn_centre=centre, turn_crop_m=0.1)  # the whole T within reach
+        head = LowLevelPolicy(cfg).head.eval()
+        with torch.no_grad():
+            out = head.maps(prev, cur, torch.zeros(2, dtype=torch.long))
+            pick_rc, place_rc = (head.maps.grid.to_pixel(xy) for xy in pick_xy)
+            shift = torch.tensor([[0.7, -0.5]])
+            logits[centre] = [head.turn_yaw.logits(out, p, q) for p, q in ((pick_rc, place_rc),
+                                                                         (pick_rc + shift, place_rc - shift))]
+    assert not torch.allclose(*logits["pixel"], atol=1e-4)
+    assert torch.allclose(*logits["changed-centroid"], atol=1e-4)
+    with pytest.raises(ValueError, match=r"turn_centre must be one of \('pixel', 'changed-centroid'\)"):
+        LowLevelConfig.from_preset("cpu-small", turn_centre="middle")
