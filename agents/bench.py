@@ -141,7 +141,8 @@ def print_low_level_table(run: Path, cfg_low_level: dict[str, Any], results: dic
               f"{100 * r['pick_within_1cm']:6.0f}% {100 * r['place_within_1cm']:7.0f}% {100 * r['pick_within_2cm']:6.0f}% "
               f"{100 * r['place_within_2cm']:7.0f}% {100 * r['both_within_2cm']:6.0f}% {r['turn_median_deg']:8.1f}")
     print("cm: median distance to the demonstrated pick / place (push start / end); <=1, <=2: share of samples "
-          "within 1 / 2 cm; turn: median |(yaw1 - yaw0) - demonstrated|, pick-and-place only.")
+          "within 1 / 2 cm; turn: median |(yaw1 - yaw0) - demonstrated| modulo the picked object's symmetry, "
+          "pick-and-place only.")
 
 
 # ---------------------------------------------------------------------------------- grounding

@@ -5,6 +5,7 @@ demonstrations generated once for the module (3 episodes, 4 keyframe samples).""
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 
@@ -385,6 +386,22 @@ def test_low_level_errors_and_their_benchmark_table(dataset, demos, tmp_path, ca
     assert list(results) == ["SweepWithoutExceeding-v1"]
     assert results["SweepWithoutExceeding-v1"]["pick_median_cm"] == pytest.approx(summary["pick_median_cm"])
     assert "gcbc on top-view-maps" in capsys.readouterr().out
+
+
+def test_turn_errors_count_modulo_the_picked_objects_symmetry():
+    from agents.low_level_metrics import picked_symmetry, turn_error_deg
+    from cotd_maniskill.top_view import table_to_pixel
+
+    action = torch.tensor([[-0.1, 0.1, 0.0, 0.0, -0.2, 0.5]] * 4)
+    seg = torch.zeros(4, 2, 32, 32, dtype=torch.int32)
+    r, c = table_to_pixel(action[0, 0:2].double(), 32).round().long().tolist()
+    seg[:3, 1, r, c] = torch.tensor([7, 8, 9], dtype=torch.int32)
+    objects = [{7: {"shape": "star"}}, {8: {"shape": "bowl"}}, {9: {"shape": "letter_T"}}, {}]
+    symmetry = picked_symmetry({"seg_prev": seg, "objects": objects}, action, top=1)
+    assert symmetry.tolist() == [5, 0, 1, 1]  # a star, a bowl, a T, nothing known there
+    pred = action.clone()
+    pred[:, 5] += math.radians(72 + 3)  # a fifth of a turn and 3 degrees more
+    assert turn_error_deg(pred, action, symmetry).tolist() == pytest.approx([3, 0, 75, 75], abs=1e-3)
 
 
 def test_a_prompt_with_words_the_tokenizer_never_saw_is_warned_about_not_refused(dataset):
