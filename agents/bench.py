@@ -115,7 +115,7 @@ def trained_policy_dir(run: Path) -> Path:
 
 
 def bench_low_level(run: Path, data: list[str], samples: int | None, threads: int) -> dict[str, dict[str, float]]:
-    """{task: summary} of the run's low-level head on the held-out demonstrations `data`."""
+    """{"task level": summary} of the run's low-level head on each held-out demonstration set of `data`."""
     import torch
 
     from agents.low_level_metrics import primitive_errors, summarize
@@ -127,17 +127,18 @@ def bench_low_level(run: Path, data: list[str], samples: int | None, threads: in
     out = {}
     for path in data:
         dataset = KeyframeDataset(path)
-        task = ",".join(sorted(dataset.seeds()))
-        out[task] = summarize(primitive_errors(policy.low_level, dataset, max_samples=samples))
+        seeds = dataset.seeds()  # one row per data path: "task level", so two levels of one task stay apart
+        name = ",".join(f"{task} {','.join(sorted(levels))}" for task, levels in sorted(seeds.items()))
+        out[name] = summarize(primitive_errors(policy.low_level, dataset, max_samples=samples))
     return out
 
 
 def print_low_level_table(run: Path, cfg_low_level: dict[str, Any], results: dict[str, dict[str, float]]) -> None:
     print(f"low-level head of {run}: {cfg_low_level['head']} on {cfg_low_level['encoder']}, held-out samples")
-    print(f"{'task':28s} {'samples':>7s} {'pick cm':>7s} {'place cm':>8s} {'pick<=1':>7s} {'place<=1':>8s} "
+    print(f"{'task level':32s} {'samples':>7s} {'pick cm':>7s} {'place cm':>8s} {'pick<=1':>7s} {'place<=1':>8s} "
           f"{'pick<=2':>7s} {'place<=2':>8s} {'both<=2':>7s} {'turn deg':>8s}")
     for task, r in results.items():
-        print(f"{task:28s} {r['samples']:7d} {r['pick_median_cm']:7.2f} {r['place_median_cm']:8.2f} "
+        print(f"{task:32s} {r['samples']:7d} {r['pick_median_cm']:7.2f} {r['place_median_cm']:8.2f} "
               f"{100 * r['pick_within_1cm']:6.0f}% {100 * r['place_within_1cm']:7.0f}% {100 * r['pick_within_2cm']:6.0f}% "
               f"{100 * r['place_within_2cm']:7.0f}% {100 * r['both_within_2cm']:6.0f}% {r['turn_median_deg']:8.1f}")
     print("cm: median distance to the demonstrated pick / place (push start / end); <=1, <=2: share of samples "
@@ -180,9 +181,9 @@ def bench_grounding(run: Path, data: list[str], samples: int | None, threads: in
 
 def print_grounding_table(run: Path, results: dict[str, dict[str, float]]) -> None:
     print(f"grounding module of {run}, held-out samples (both streams of each)")
-    print(f"{'task':28s} {'samples':>7s} {'source':>7s} {'dest':>7s} {'chance':>7s} {'done acc':>8s}")
+    print(f"{'task level':32s} {'samples':>7s} {'source':>7s} {'dest':>7s} {'chance':>7s} {'done acc':>8s}")
     for task, r in results.items():
-        print(f"{task:28s} {r['samples']:7d} {100 * r.get('source_hit', float('nan')):6.0f}% "
+        print(f"{task:32s} {r['samples']:7d} {100 * r.get('source_hit', float('nan')):6.0f}% "
               f"{100 * r.get('destination_hit', float('nan')):6.0f}% {100 * r.get('source_chance', float('nan')):6.1f}% "
               f"{100 * r['done_acc']:7.0f}%")
     print("source / dest: share of samples whose most likely pixel is on the moved object before / after; "

@@ -383,8 +383,8 @@ def test_low_level_errors_and_their_benchmark_table(dataset, demos, tmp_path, ca
     assert summary["samples"] == len(dataset) and 0 <= summary["both_within_2cm"] <= summary["pick_within_2cm"] <= 1
     policy.save_pretrained(tmp_path / "policy")
     results = bench.main(["low-level", "--run", str(tmp_path), "--data", str(demos)])
-    assert list(results) == ["SweepWithoutExceeding-v1"]
-    assert results["SweepWithoutExceeding-v1"]["pick_median_cm"] == pytest.approx(summary["pick_median_cm"])
+    assert list(results) == ["SweepWithoutExceeding-v1 train"]
+    assert results["SweepWithoutExceeding-v1 train"]["pick_median_cm"] == pytest.approx(summary["pick_median_cm"])
     assert "gcbc on top-view-maps" in capsys.readouterr().out
 
 
