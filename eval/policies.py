@@ -79,7 +79,10 @@ class PolicySpec:
         if self.kind_class.needs_run(self.low_level) and not self.run:
             raise PolicyError(f"policy {self.kind!r} (low_level {self.low_level!r}) needs a run directory")
         if self.run:
-            check_checkpoint(policy_dir(self.run))  # fails early, in the parent process, with the reason
+            from agents.methods import get_method  # torch, diffusers, transformers: only when a run is given
+
+            # fails early, in the parent process, with the reason
+            check_checkpoint(policy_dir(self.run), get_method(run_method(self.run)).config_class)
 
     @property
     def kind_class(self) -> type["PolicyKind"]:
@@ -93,16 +96,22 @@ class PolicySpec:
         return {**asdict(self), "label": self.label}
 
 
-def check_checkpoint(path: Path) -> Path:
+def check_checkpoint(path: Path, config_class=None) -> Path:
     """Refuse a damaged policy directory before any episode runs, naming the file: a config.json
-    that is not a JSON object, a model.safetensors whose header cannot be read (a truncated
-    copy), so that a broken run is never scored as a policy that tried and failed."""
+    that is not a JSON object (or, given the method's `config_class`, not one this code reads: a
+    field it does not know, a value it refuses), a model.safetensors whose header cannot be read
+    (a truncated copy), so that a broken run is never scored as a policy that tried and failed."""
     config = path / "config.json"
     try:
         if not isinstance(json.loads(config.read_text()), dict):
             raise ValueError("not a JSON object")
     except (ValueError, UnicodeDecodeError) as err:
         raise PolicyError(f"{config}: not a readable policy config ({err})") from None
+    if config_class is not None:
+        try:
+            config_class.load(config)
+        except (ValueError, TypeError) as err:
+            raise PolicyError(f"{config}: a config this code cannot read ({err})") from None
     weights = path / "model.safetensors"
     try:
         with safe_open(str(weights), framework="numpy") as f:

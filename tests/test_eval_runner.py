@@ -189,6 +189,12 @@ def test_a_damaged_run_is_refused_before_any_episode_naming_the_file(tiny_run, t
     (broken / "policy" / "config.json").write_text("{\n  oops")
     with pytest.raises(PolicyError, match=r"policy/config.json: not a readable policy config"):
         PolicySpec("cotd", run=str(broken))
+    config = json.loads((tiny_run / "policy" / "config.json").read_text())
+    config["low_level"]["a_field_from_other_code"] = 1  # e.g. written by a newer or older version
+    (broken / "policy" / "config.json").write_text(json.dumps(config))
+    with pytest.raises(PolicyError, match=r"policy/config.json: a config this code cannot read .*"
+                                          r"unknown keys \['a_field_from_other_code'\]"):
+        PolicySpec("cotd", run=str(broken))
 
 
 def test_bad_input(tmp_path):
