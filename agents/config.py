@@ -631,7 +631,7 @@ class LowLevelConfig(ConfigBase):
     turn: str = "bins"  # the reader of checkpoints saved before it existed; cpu-small reads rotated crops
     turn_crop_m: float = 0.045
     turn_augment: float = 0.5
-    turn_centre: str = "pixel"
+    turn_centre: str = "pixel"  # as checkpoints saved before it existed; cpu-small centres on the change
     yaw_loss_weight: float = 0.5
     map_loss_weight: float = 1.0
     flip_augment: bool = True
@@ -888,7 +888,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             optim=dict(lr=1e-3, warmup_steps=50, total_steps=800, batch_size=8),
         ),
         "low_level": dict(
-            encoder="top-view-maps", map_channels=(16, 32, 64), turn="rotated-crops",
+            encoder="top-view-maps", map_channels=(16, 32, 64), turn="rotated-crops", turn_centre="changed-centroid",
             patch_size=8, dim=128, encoder_layers=2, heads=4, fusion_blocks=2,
             mlp_hidden=256, dp_hidden=256, dp_layers=4, dp_prediction_type="sample",
             optim=dict(lr=1e-3, warmup_steps=50, total_steps=600, batch_size=16),

@@ -147,13 +147,14 @@ def test_rotated_crops_read_turns_never_demonstrated_where_bins_cannot():
     assert np.mean(dp < 20) >= 0.5, dp
 
 
-def test_cpu_small_reads_rotated_crops_and_older_checkpoints_load_as_bins():
+def test_cpu_small_reads_rotated_crops_centred_on_the_change_and_older_checkpoints_load_as_before():
     cfg = LowLevelConfig.from_preset("cpu-small")
-    assert cfg.turn == "rotated-crops"
+    assert (cfg.turn, cfg.turn_centre) == ("rotated-crops", "changed-centroid")
     saved = cfg.to_dict()
-    for key in ("turn", "turn_crop_m", "turn_augment"):  # a checkpoint saved before the field existed
+    for key in ("turn", "turn_crop_m", "turn_augment", "turn_centre"):  # a checkpoint saved before the fields existed
         saved.pop(key)
-    assert LowLevelConfig.from_dict(saved).turn == "bins"
+    older = LowLevelConfig.from_dict(saved)
+    assert (older.turn, older.turn_centre) == ("bins", "pixel")
     with pytest.raises(ValueError, match=r"turn must be one of \('bins', 'rotated-crops'\)"):
         LowLevelConfig.from_preset("cpu-small", turn="transporter")
 
