@@ -593,19 +593,21 @@ class LowLevelConfig(ConfigBase):
       the top views (`top_view_index` in the data's views) gives pick and place maps over the
       pixels of `workspace` (x_min, x_max, y_min, y_max; pixels map to the table through the top
       camera's geometry), `map_size` px square (None: `image_size`; a smaller size that divides
-      it reads the top view averaged down, while the turn's crops keep the rendered pixels); `gcbc` reads `yaw_bins` yaw bins at the chosen pixels (loss weight
-      `yaw_loss_weight`): the grasp yaw from the features at the pick, the object's turn as
-      `turn` says, "bins" (classified from the features at pick and place: only turns the
-      training set showed are ever predicted) or "rotated-crops" (`agents.rotated_crops`: the
-      observation's crop at the pick, of radius `turn_crop_m` metres, turned by every bin's angle
-      and matched with the subgoal's crop at the place; equivariant, so a turn never
-      demonstrated is read as well as one that was; in training the subgoal's crop of a
-      `turn_augment` share of the samples is turned by a random bin, so that every turn is
-      trained; `turn_centre` "pixel" centres the crops at the pick and place pixels, "changed-centroid"
-      at the centroid of the changed pixels within the crop around them: the object's own centre
-      at both ends, whatever fraction of a pixel the maps' argmax is off); `dp` samples the features at its noisy action and trains the maps
-      beside its diffusion loss with weight `map_loss_weight` (with `turn` "rotated-crops" its
-      yaw1 is the sampled yaw0 plus the turn matched at the sampled pick and place); `flip_augment` trains both on
+      it reads the top view averaged down, while the turn's crops keep the rendered pixels);
+      `gcbc` reads `yaw_bins` yaw bins at the chosen pixels (loss weight `yaw_loss_weight`): the
+      grasp yaw from the features at the pick, the object's turn as `turn` says, "bins"
+      (classified from the features at pick and place: only turns the training set showed are
+      ever predicted) or "rotated-crops" (`agents.rotated_crops`: the observation's crop at the
+      pick, of radius `turn_crop_m` metres, turned by every bin's angle and matched with the
+      subgoal's crop at the place; equivariant, so a turn never demonstrated is read as well as
+      one that was; in training the subgoal's crop of a `turn_augment` share of the samples is
+      turned by a random bin, so that every turn is trained; `turn_centre` "pixel" centres the
+      crops at the pick and place pixels, "changed-centroid" at the centroid of the changed
+      pixels within the crop around them: the object's own centre at both ends, whatever
+      fraction of a pixel the maps' argmax is off); `dp` samples the features at its noisy
+      action and trains the maps beside its diffusion loss with weight `map_loss_weight` (with
+      `turn` "rotated-crops" its yaw1 is the sampled yaw0 plus the turn matched at the sampled
+      pick and place); `flip_augment` trains both on
       samples mirrored at random about the workspace's axes, `reverse_augment` on pick-and-place
       samples played backwards (subgoal and observation, place and pick swapped),
       `colour_augment` on recoloured samples (RGB channels permuted, brightness scaled);

@@ -28,7 +28,6 @@ from agents.rotated_crops import MapTurn, YawBins, wrap_angle
 from agents.top_view_maps import MapOutput, TopViewMaps, refined_argmax, sample_features
 
 
-
 class VectorGCBC(nn.Module):
     """An MLP on the fused feature regressing the normalised action."""
 
