@@ -17,6 +17,7 @@ from agents.methods import METHODS
 from agents.runs import POLICY_DIR, run_method
 from cotd_maniskill.dataset import KeyframeDataset, collate
 from eval import cli_common as cc
+from eval.policies import PolicyError
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -132,10 +133,14 @@ def test_trains_as_a_method_and_evaluates_as_its_own_row(sweep_demos, tmp_path):
         train.main(["--method", "susie", "--data", str(sweep_demos), "--out", str(run), "--preset", "cpu-tiny",
                     "--steps", "3", "--resume", "--set", "prompt_encoder.num_layers=3", "--no-progress"])
     # runs of two methods given together: one row each, labelled by the method they were trained with
+    relabelled = tmp_path / "relabelled"  # a SuSIE policy in a run that says cotd: refused before any episode
+    shutil.copytree(run, relabelled)
+    manifest = json.loads((relabelled / "data.json").read_text())
+    (relabelled / "data.json").write_text(json.dumps({**manifest, "method": "cotd"}))
+    with pytest.raises(PolicyError, match=r"config of a SuSIE policy \(SuSIEConfig\), not of CoTDiffusion"):
+        cc.policy_specs([str(relabelled)], ["cotd"])
     other = tmp_path / "cotd-run"
-    shutil.copytree(run, other)
-    manifest = json.loads((other / "data.json").read_text())
-    (other / "data.json").write_text(json.dumps({**manifest, "method": "cotd"}))
+    train.main(["--data", str(sweep_demos), "--out", str(other), "--preset", "cpu-tiny", "--steps", "1", "--no-progress"])
     second = tmp_path / "susie-run2"
     shutil.copytree(run, second)
     policies = cc.policy_specs([str(run), str(other), str(second)], ["cotd"])
