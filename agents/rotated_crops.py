@@ -10,7 +10,7 @@ is turned by every candidate angle and compared with the subgoal's crop around t
 
 so the network only has to learn features that tell an object's orientation apart; which angle
 matches is geometry. Trained on turns near 0, every other angle is a negative, and the query
-encoder sees the object at every turn; `MapGCBC` also turns the subgoal's crop of a share of the
+encoder sees the object at every turn; `MapTurn` also turns the subgoal's crop of a share of the
 samples by a random angle (`LowLevelConfig.turn_augment`), so that the key encoder does too and
 every turn is a target. Both crops show only the pixels that changed
 between x and g (`cotd_maniskill.residual.rgb_changed`, the project's one rule), with the changed
@@ -54,6 +54,11 @@ class YawBins:
     def angle(self, index: torch.Tensor) -> torch.Tensor:
         a = index.to(torch.float32) * (self.period / self.bins)
         return torch.remainder(a + self.period / 2, self.period) - self.period / 2
+
+    @torch.no_grad()
+    def mean_error_deg(self, logits: torch.Tensor, angle: torch.Tensor) -> float:
+        """The mean |argmax bin's angle - angle| (degrees, wrapped) over a batch of logits (B, bins)."""
+        return wrap_angle(self.angle(logits.argmax(dim=1)) - angle).abs().mean().item() * 180 / math.pi
 
 
 def crop_pixels(radius_m: float, metres_per_pixel: float) -> int:
@@ -137,7 +142,8 @@ def changed_centroid(changed: torch.Tensor, rc: torch.Tensor, radius: float) -> 
     near = (rows - rc[:, 0, None, None]) ** 2 + (cols - rc[:, 1, None, None]) ** 2 <= radius ** 2
     weight = changed.to(rc.dtype) * near
     mass = weight.sum(dim=(1, 2))
-    centre = torch.stack([(weight * rows).sum(dim=(1, 2)), (weight * cols).sum(dim=(1, 2))], dim=1) / mass.clamp_min(1)[:, None]
+    centre = torch.stack([(weight * rows).sum(dim=(1, 2)), (weight * cols).sum(dim=(1, 2))], dim=1)
+    centre = centre / mass.clamp_min(1)[:, None]
     return torch.where(mass[:, None] > 0, centre, rc)
 
 
@@ -187,10 +193,7 @@ class MapTurn(RotatedCropTurn):
             goal_turn = torch.where(u < self.augment, self.bins.angle(bins), torch.zeros(n, device=device))
             turn = wrap_angle(turn + goal_turn)
         logits = self.logits(out, pick_rc, place_rc, goal_turn)
-        loss = F.cross_entropy(logits, self.bins.index(turn))
-        with torch.no_grad():
-            degrees = wrap_angle(self.bins.angle(logits.argmax(dim=1)) - turn).abs().mean().item() * 180 / math.pi
-        return loss, degrees
+        return F.cross_entropy(logits, self.bins.index(turn)), self.bins.mean_error_deg(logits, turn)
 
     def read(self, out, pick_rc: torch.Tensor, place_rc: torch.Tensor) -> torch.Tensor:
         """The turn (B,) radians: matching scores vary smoothly with the angle, so the peak is refined."""

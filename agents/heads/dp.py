@@ -147,7 +147,8 @@ class MapDP(nn.Module):
                                                                                      action, generator)
         turn_loss, turn_info = 0.0, {}
         if self.turn is not None:  # at the demonstrated pixels, before the condition replaces the pick
-            turn_loss, turn_deg = self.turn.loss(out, pick_rc, place_rc, wrap_angle(action[:, 5] - action[:, 2]), generator)
+            turn = wrap_angle(action[:, 5] - action[:, 2])
+            turn_loss, turn_deg = self.turn.loss(out, pick_rc, place_rc, turn, generator)
             turn_info = {"turn_loss": turn_loss.item(), "turn_deg": turn_deg}
         # the condition of acting: the maps' own picks and places (the place map was given the
         # demonstrated pick, as when acting it is given its own)

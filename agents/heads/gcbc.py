@@ -78,7 +78,7 @@ class MapGCBC(nn.Module):
         else:
             turn_logits = self.turn_yaw(at.flatten(1))
             turn_loss = F.cross_entropy(turn_logits, self.turn_bins.index(turn))
-            turn_deg = wrap_angle(self.turn_bins.angle(turn_logits.argmax(dim=1)) - turn).abs().mean().item() * 180 / math.pi
+            turn_deg = self.turn_bins.mean_error_deg(turn_logits, turn)
         yaw_loss = F.cross_entropy(grasp_logits, self.grasp_bins.index(yaw0)) + turn_loss
         loss = map_loss + self.cfg.yaw_loss_weight * yaw_loss
         return loss, {"loss": loss.item(), **info, "yaw_loss": yaw_loss.item(), "turn_loss": turn_loss.item(),
