@@ -611,6 +611,11 @@ class LowLevelConfig(ConfigBase):
       samples mirrored at random about the workspace's axes, `reverse_augment` on pick-and-place
       samples played backwards (subgoal and observation, place and pick swapped),
       `colour_augment` on recoloured samples (RGB channels permuted, brightness scaled);
+      any encoder: `object_colour_augment` is the share of training samples whose objects each
+      get a random colour (`agents.top_view_maps.random_object_colours`; read from the demos'
+      segmentation), `stack_augment` the share of pick-and-place samples turned into a placement
+      onto a copy of another object (`random_stacks`, the top view only), `turn_in_place_augment`
+      the share replaced by a turn of the moved object in place (`random_turns_in_place`);
     - "cross-attention" (§E.2: a ViT on each image, observation tokens querying subgoal tokens;
       `patch_size`, `dim`, `heads`, `encoder_layers`, `fusion_blocks`);
     - "conv-keypoints" (early fusion through a CNN of `conv_channels`, read out as `keypoints`
@@ -639,6 +644,9 @@ class LowLevelConfig(ConfigBase):
     flip_augment: bool = True
     reverse_augment: bool = True
     colour_augment: bool = True
+    object_colour_augment: float = 0.0  # as checkpoints saved before it existed; cpu-small recolours objects
+    stack_augment: float = 0.0
+    turn_in_place_augment: float = 0.0
     num_views: int = 2
     image_size: int = 128
     patch_size: int = 16
@@ -670,6 +678,9 @@ class LowLevelConfig(ConfigBase):
         if not 0.0 <= self.turn_augment <= 1.0:
             self._fail("turn_augment", f"must be a share in [0, 1], got {self.turn_augment!r}")
         self._one_of("turn_centre", TURN_CENTRES)
+        for name in ("object_colour_augment", "stack_augment", "turn_in_place_augment"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                self._fail(name, f"must be a share in [0, 1], got {getattr(self, name)!r}")
         if not self.conv_channels or not all(c > 0 for c in self.conv_channels):
             self._fail("conv_channels", f"must be positive ints, got {self.conv_channels!r}")
         if self.encoder == "conv-keypoints" and any(c % 8 for c in self.conv_channels):

@@ -27,6 +27,7 @@ from agents.config import LowLevelConfig
 from agents.heads import HEADS
 from agents.normalizer import ActionNormalizer
 from agents.planner import load_checkpoint, save_checkpoint
+from agents.top_view_maps import TopViewGrid, random_object_colours, random_stacks, random_turns_in_place
 
 
 class LowLevelPolicy(nn.Module):
@@ -38,16 +39,35 @@ class LowLevelPolicy(nn.Module):
         self.cfg = cfg
         self.normalizer = ActionNormalizer(cfg.action_dim, cfg.angle_dims, cfg.normalizer)
         self.head = HEADS.get(cfg.head)(cfg)
+        self.image_grid = TopViewGrid(cfg)  # the top view's pixels (the segmentation augmentations')
 
     def _check_pair(self, obs_rgb: torch.Tensor, goal_rgb: torch.Tensor):
         if obs_rgb.shape != goal_rgb.shape:
             raise ValueError(f"obs_rgb {tuple(obs_rgb.shape)} and goal_rgb {tuple(goal_rgb.shape)} differ in shape")
 
     def forward(self, obs_rgb: torch.Tensor, goal_rgb: torch.Tensor, end_effector: torch.Tensor,
-                action: torch.Tensor, generator: torch.Generator | None = None):
+                action: torch.Tensor, generator: torch.Generator | None = None,
+                obs_seg: torch.Tensor | None = None, goal_seg: torch.Tensor | None = None, object_ids=None):
         """L_psi on a batch of (x_{i,t}, g_i, end effector, expert action a_{i,t}). Returns
-        (loss, info)."""
+        (loss, info). `obs_seg` / `goal_seg` (B, V, H, W) and `object_ids` (one list per sample)
+        are the segmentation `cfg.object_colour_augment` recolours the objects by."""
         self._check_pair(obs_rgb, goal_rgb)
+        cfg = self.cfg
+        if self.training and (cfg.object_colour_augment > 0 or cfg.stack_augment > 0 or cfg.turn_in_place_augment > 0):
+            if obs_seg is None or goal_seg is None or object_ids is None:
+                raise ValueError("low_level.object_colour_augment, stack_augment and turn_in_place_augment need the "
+                                 "segmentation of both images and the object ids (the KeyframeDataset's seg_prev, "
+                                 "seg_cur and objects)")
+            if cfg.object_colour_augment > 0:
+                obs_rgb, goal_rgb = random_object_colours(obs_rgb, goal_rgb, obs_seg, goal_seg, object_ids,
+                                                          cfg.object_colour_augment, generator)
+            if cfg.stack_augment > 0:
+                obs_rgb, goal_rgb = random_stacks(obs_rgb, goal_rgb, obs_seg, goal_seg, object_ids, end_effector,
+                                                  cfg.stack_augment, cfg.top_view_index, generator)
+            if cfg.turn_in_place_augment > 0:
+                obs_rgb, goal_rgb, action = random_turns_in_place(
+                    obs_rgb, goal_rgb, obs_seg, goal_seg, object_ids, action, end_effector, cfg.turn_in_place_augment,
+                    self.image_grid, cfg.top_view_index, generator=generator)
         return self.head.loss(obs_rgb, goal_rgb, end_effector, action, self.normalizer, generator=generator)
 
     @torch.no_grad()

@@ -69,7 +69,7 @@ STAGE_PART = {"align": "alignment", "planner": "planner", "low-level": "low_leve
 STAGE_FIELDS = {
     "align": {"frames": ("x0", "x_prev", "x_cur", "x_next"), "segmentation": True, "prompt": True},
     "planner": {"frames": ("x0", "x_prev", "x_cur"), "segmentation": True, "prompt": True},
-    "low-level": {"frames": ("x_prev", "x_cur"), "segmentation": False, "prompt": False},
+    "low-level": {"frames": ("x_prev", "x_cur"), "segmentation": True, "prompt": False},  # for object recolouring
 }
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
@@ -164,7 +164,8 @@ class CoTDiffusionPolicy(nn.Module):
             kwargs = forward_backward_batch(batch["x_prev"], batch["x_cur"], tokens, mask, spatial)
             return self.planner(**kwargs, generator=generator)
         return self.low_level(batch["x_prev"], batch["x_cur"], batch["end_effector"], batch["action"],
-                              generator=generator)
+                              generator=generator, obs_seg=batch.get("seg_prev"), goal_seg=batch.get("seg_cur"),
+                              object_ids=_object_ids(batch))
 
     @torch.no_grad()
     def frozen_condition(self, x0, seg0, x, seg, end_effector, prompts, object_ids=None):

@@ -27,6 +27,7 @@ soft-argmax of the 3 x 3 window around it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,6 +37,7 @@ from torch import nn
 
 from agents.config import LowLevelConfig
 from agents.low_level_encoders import check_end_effector, check_images
+from agents.rotated_crops import crop_pixels, rotated_crops, wrap_angle
 from cotd_maniskill.top_view import pixel_to_table, table_to_pixel, workspace_pixel_mask
 from cotd_maniskill.workspace import Workspace
 
@@ -227,6 +229,135 @@ def random_colours(obs_rgb: torch.Tensor, goal_rgb: torch.Tensor, generator: tor
         return out.round().clamp(0, 255).to(torch.uint8)
 
     return recolour(obs_rgb), recolour(goal_rgb)
+
+
+def random_object_colours(obs_rgb: torch.Tensor, goal_rgb: torch.Tensor, obs_seg: torch.Tensor, goal_seg: torch.Tensor,
+                          object_ids, share: float, generator: torch.Generator | None = None):
+    """Give every object of a `share` of the samples a new colour, the same in observation and
+    subgoal (and every view): its pixels (where the segmentation `obs_seg` / `goal_seg`,
+    (B, V, H, W), holds its id; `object_ids` one list per sample) become c + s (p - m), where m is
+    the object's mean colour, c a random colour (a random grey level plus a random chroma, often
+    small: greys as the table's are drawn too) and s in [0.5, 1.5] scales its texture's contrast.
+    The L2 levels give objects textures never seen in their role (a gray or granite block on the
+    gray table, a cyan one where only bases were cyan); the maps must find where an object left and
+    appeared whatever it looks like, which `random_colours` (one change for the whole image) does
+    not teach."""
+    b = obs_rgb.shape[0]
+    device = generator.device if generator is not None else None
+
+    def uniform(*shape):
+        return torch.rand(*shape, generator=generator, device=device).to(obs_rgb.device)
+
+    obs_out, goal_out = obs_rgb.clone(), goal_rgb.clone()
+    grey_axis = torch.ones(3, device=obs_rgb.device) / 3 ** 0.5
+    for i in torch.nonzero(uniform(b) < share).flatten().tolist():
+        for obj in object_ids[i]:
+            in_obs, in_goal = obs_seg[i] == obj, goal_seg[i] == obj  # (V, H, W)
+            pixels = torch.cat([obs_rgb[i].permute(0, 2, 3, 1)[in_obs], goal_rgb[i].permute(0, 2, 3, 1)[in_goal]]).float()
+            if not len(pixels):
+                continue
+            direction = uniform(3) - 0.5
+            direction = direction - (direction @ grey_axis) * grey_axis  # chroma: orthogonal to the grey axis
+            direction = direction / direction.norm().clamp(min=1e-6)
+            colour = 255 * (0.1 + 0.8 * uniform(1)) + 128 * uniform(1) ** 2 * direction
+            contrast = 0.5 + uniform(1)
+            mean = pixels.mean(dim=0)
+            for images, out, where in ((obs_rgb, obs_out, in_obs), (goal_rgb, goal_out, in_goal)):
+                hwc = out[i].permute(0, 2, 3, 1)  # a view of out[i]
+                new = colour + contrast * (images[i].permute(0, 2, 3, 1)[where].float() - mean)
+                hwc[where] = new.round().clamp(0, 255).to(out.dtype)
+    return obs_out, goal_out
+
+
+def random_stacks(obs_rgb: torch.Tensor, goal_rgb: torch.Tensor, obs_seg: torch.Tensor, goal_seg: torch.Tensor,
+                  object_ids, end_effector: torch.Tensor, share: float, top_view: int,
+                  generator: torch.Generator | None = None):
+    """Turn a `share` of the pick-and-place samples into placements onto another object: a copy
+    of another object of the scene (its pixels in the observation's top view) is laid where the
+    moved object lands, in the observation and, under the moved object, in the subgoal; the
+    primitive stays as it was. The moved object is the one whose segmentation centroid moves
+    most. Without it every demonstrated place is on bare table in the observation, and the
+    maps, shown a stack (rearrange's L3 "stack" demand), pick where the top of the stack changed
+    (measured on held-out rearrange L3 demos). Only the top view (`top_view`) is changed; a
+    sample whose copy would cover the moved object's start is left as it was."""
+    b = obs_rgb.shape[0]
+    device = generator.device if generator is not None else None
+    draw = torch.rand(b, generator=generator, device=device).to(obs_rgb.device)
+    pick = torch.rand(b, generator=generator, device=device).to(obs_rgb.device)
+    obs_out, goal_out = obs_rgb.clone(), goal_rgb.clone()
+    size = obs_rgb.shape[-1]
+    for i in torch.nonzero((draw < share) & (end_effector.to(obs_rgb.device) == 0)).flatten().tolist():
+        seg_o, seg_g = obs_seg[i, top_view], goal_seg[i, top_view]
+        moved = _moved_object(seg_o, seg_g, object_ids[i])
+        others = [o for o in object_ids[i] if o != moved and (seg_o == o).any()]
+        if moved is None or not others:
+            continue
+        base = others[min(int(pick[i] * len(others)), len(others) - 1)]
+        rc = torch.nonzero(seg_o == base)
+        shift = (torch.nonzero(seg_g == moved).float().mean(dim=0) - rc.float().mean(dim=0)).round().long()
+        to = rc + shift
+        inside = ((to >= 0) & (to < size)).all(dim=1)
+        rc, to = rc[inside], to[inside]
+        if not len(to) or (seg_o[to[:, 0], to[:, 1]] == moved).any():
+            continue
+        pixels = obs_rgb[i, top_view][:, rc[:, 0], rc[:, 1]]  # (3, N)
+        obs_out[i, top_view][:, to[:, 0], to[:, 1]] = pixels
+        under = seg_g[to[:, 0], to[:, 1]] != moved
+        goal_out[i, top_view][:, to[under, 0], to[under, 1]] = pixels[:, under]
+    return obs_out, goal_out
+
+
+def _moved_object(seg_o: torch.Tensor, seg_g: torch.Tensor, ids) -> int | None:
+    """The object whose segmentation centroid moves most between two (H, W) segmentations."""
+    moves = {}
+    for obj in ids:
+        on_o, on_g = torch.nonzero(seg_o == obj).float(), torch.nonzero(seg_g == obj).float()
+        if len(on_o) and len(on_g):
+            moves[obj] = float((on_g.mean(dim=0) - on_o.mean(dim=0)).norm())
+    return max(moves, key=moves.get) if moves else None
+
+
+def random_turns_in_place(obs_rgb: torch.Tensor, goal_rgb: torch.Tensor, obs_seg: torch.Tensor, goal_seg: torch.Tensor,
+                          object_ids, action: torch.Tensor, end_effector: torch.Tensor, share: float,
+                          grid: TopViewGrid, top_view: int, crop_m: float = 0.06,
+                          generator: torch.Generator | None = None):
+    """Replace a `share` of the pick-and-place samples by a turn in place: the subgoal's top view
+    becomes the observation's with the moved object turned by a random angle about the pick
+    pixel (its old pixels filled from the subgoal, where it has left), and the primitive picks
+    and places at that pixel, yaw1 = yaw0 + the angle. Every demonstrated train-level place is
+    away from the pick, so the place map learns never to place where it picked, and a turn in
+    place (rearrange's L3 "rotate" demand) puts the place anywhere else (measured on held-out
+    rearrange L3 demos). Only the top view (`top_view`) is changed; `grid` is the top view's
+    pixel <-> table map. Returns (obs, goal, action)."""
+    b = obs_rgb.shape[0]
+    device = generator.device if generator is not None else None
+    draw = torch.rand(b, generator=generator, device=device).to(obs_rgb.device)
+    angles = (2 * torch.rand(b, generator=generator, device=device) - 1).to(obs_rgb.device) * math.pi
+    goal_out, action_out = goal_rgb.clone(), action.clone()
+    size = obs_rgb.shape[-1]
+    side = crop_pixels(crop_m, grid.metres_per_pixel())
+    half = side // 2
+    for i in torch.nonzero((draw < share) & (end_effector.to(obs_rgb.device) == 0)).flatten().tolist():
+        seg_o, seg_g = obs_seg[i, top_view], goal_seg[i, top_view]
+        moved = _moved_object(seg_o, seg_g, object_ids[i])
+        if moved is None:
+            continue
+        centre = grid.to_pixel(action[i:i + 1, 0:2].float())[0].round()
+        r, c = int(centre[0]), int(centre[1])
+        if not (half <= r < size - half and half <= c < size - half):
+            continue
+        obs_top = obs_rgb[i, top_view].float()
+        mask = (seg_o == moved).float()
+        turned = rotated_crops(torch.cat([obs_top, mask[None]])[None], centre[None], angles[i:i + 1, None], side)[0, 0]
+        goal_top = torch.where(mask.bool(), goal_rgb[i, top_view].float(), obs_top)  # the object taken away
+        window = goal_top[:, r - half:r + half + 1, c - half:c + half + 1]
+        on = turned[3] > 0.5
+        window[:, on] = turned[:3, on]
+        goal_out[i, top_view] = goal_top.round().clamp(0, 255).to(goal_out.dtype)
+        xy = grid.to_table(centre[None].to(action.dtype))[0]
+        action_out[i, [0, 1, 3, 4]] = torch.stack([xy[0], xy[1], xy[0], xy[1]]).to(action.dtype)
+        action_out[i, 5] = wrap_angle(action[i, 2] + angles[i]).to(action.dtype)
+    return obs_rgb, goal_out, action_out
 
 
 @dataclass

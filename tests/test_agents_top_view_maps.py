@@ -295,6 +295,102 @@ def test_random_reversals_play_pick_and_place_backwards_and_keep_pushes():
     assert torch.equal(r_action[~reversed_], action[~reversed_])
 
 
+def squares_segmentation(prev, cur, side: int = 3):
+    """The segmentation of `moved_squares`: id 7 on the square, 0 elsewhere."""
+    colour = torch.tensor([230, 200, 30], dtype=torch.uint8)[:, None, None]
+    def seg(images):
+        on = (images == colour).all(dim=2) | ((images[:, :, 0] == 20) & (images[:, :, 1] == colour[1]))
+        return torch.where(on, 7, 0)
+    return seg(prev), seg(cur)
+
+
+def test_random_object_colours_recolour_each_object_alike_in_both_images_and_nothing_else():
+    from agents.top_view_maps import random_object_colours
+
+    prev, cur, _ = moved_squares(32)
+    seg_prev, seg_cur = squares_segmentation(prev, cur)
+    ids = [[7]] * 32
+    r_prev, r_cur = random_object_colours(prev, cur, seg_prev, seg_cur, ids, 0.5, torch.Generator().manual_seed(0))
+    assert r_prev.dtype == torch.uint8 and r_prev.shape == prev.shape
+    off = (seg_prev == 0)[:, :, None].expand_as(prev)
+    assert torch.equal(r_prev[off], prev[off]) and torch.equal(r_cur[(seg_cur == 0)[:, :, None].expand_as(cur)],
+                                                               cur[(seg_cur == 0)[:, :, None].expand_as(cur)])
+    changed = torch.tensor([not torch.equal(r_prev[i], prev[i]) for i in range(32)])
+    assert 8 < changed.sum() < 24  # about half the samples
+    for i in torch.nonzero(changed).flatten().tolist():
+        # one map from old to new colours for the object in both images: its two pixel kinds
+        # (body, bar) keep their two colours, the same in observation and subgoal
+        before = prev[i].permute(0, 2, 3, 1)[seg_prev[i] == 7]
+        after_prev = r_prev[i].permute(0, 2, 3, 1)[seg_prev[i] == 7]
+        after_cur = r_cur[i].permute(0, 2, 3, 1)[seg_cur[i] == 7]
+        body = (before == torch.tensor([230, 200, 30], dtype=torch.uint8)).all(dim=1)
+        assert len(torch.unique(after_prev[body], dim=0)) == 1 and len(torch.unique(after_prev[~body], dim=0)) == 1
+        assert torch.equal(torch.unique(after_prev, dim=0), torch.unique(after_cur, dim=0))
+    # a share of 0 changes nothing; a policy told to recolour without the segmentation refuses
+    same = random_object_colours(prev, cur, seg_prev, seg_cur, ids, 0.0, torch.Generator().manual_seed(0))
+    assert torch.equal(same[0], prev) and torch.equal(same[1], cur)
+    policy = LowLevelPolicy(config("gcbc", object_colour_augment=0.5))
+    with pytest.raises(ValueError, match="object_colour_augment, stack_augment and turn_in_place_augment need the"):
+        policy(prev[:2], cur[:2], torch.zeros(2, dtype=torch.long), torch.zeros(2, 6))
+    with pytest.raises(ValueError, match="object_colour_augment"):
+        config("gcbc", object_colour_augment=1.5)
+
+
+def test_random_stacks_lay_a_copy_of_another_object_under_the_place():
+    from agents.top_view_maps import random_stacks
+
+    prev, cur, action = moved_squares(8)
+    seg_prev, seg_cur = squares_segmentation(prev, cur)
+    base = torch.tensor([40, 90, 200], dtype=torch.uint8)[:, None, None]  # a 5 x 5 object in a corner
+    for images, seg in ((prev, seg_prev), (cur, seg_cur)):
+        images[:, :, :, 5:10, 5:10] = base
+        seg[:, :, 5:10, 5:10] = 9
+    ee = torch.tensor([0] * 6 + [1] * 2)
+    s_prev, s_cur = random_stacks(prev, cur, seg_prev, seg_cur, [[7, 9]] * 8, ee, 1.0, 1, torch.Generator().manual_seed(0))
+    assert torch.equal(s_prev[:, 0], prev[:, 0]) and torch.equal(s_cur[:, 0], cur[:, 0])  # the top view only
+    assert torch.equal(s_prev[6:], prev[6:]) and torch.equal(s_cur[6:], cur[6:])  # pushes are left alone
+    is_base = lambda im: (im == base).all(dim=0)  # noqa: E731
+    stacked = [i for i in range(6) if not torch.equal(s_prev[i], prev[i])]
+    assert len(stacked) >= 3  # (a copy that would cover the object's start is not laid)
+    for i in stacked:
+        landed = torch.nonzero(seg_cur[i, 1] == 7).float().mean(dim=0)
+        copy_prev = torch.nonzero(is_base(s_prev[i, 1]) & (seg_prev[i, 1] != 9)).float()
+        assert len(copy_prev) == 25 and (copy_prev.mean(dim=0) - landed).norm() <= 0.75  # centred where it lands
+        # in the subgoal the moved object lies on top: its pixels unchanged, the copy around it
+        assert torch.equal(s_cur[i, 1][:, seg_cur[i, 1] == 7], cur[i, 1][:, seg_cur[i, 1] == 7])
+        assert (is_base(s_cur[i, 1]) & (seg_cur[i, 1] != 9)).sum() == 25 - 9
+        assert torch.equal(s_prev[i, 1][:, seg_prev[i, 1] == 7], prev[i, 1][:, seg_prev[i, 1] == 7])
+
+
+def test_random_turns_in_place_turn_the_moved_object_about_the_pick():
+    from agents.top_view_maps import TopViewGrid, random_turns_in_place
+
+    prev, cur, action = moved_squares(8)
+    seg_prev, seg_cur = squares_segmentation(prev, cur)
+    ee = torch.tensor([0] * 6 + [1] * 2)
+    cfg = config("gcbc")
+    grid = TopViewGrid(cfg)
+    t_prev, t_cur, t_action = random_turns_in_place(prev, cur, seg_prev, seg_cur, [[7]] * 8, action, ee, 1.0, grid, 1,
+                                                    generator=torch.Generator().manual_seed(0))
+    assert torch.equal(t_prev, prev) and torch.equal(t_cur[:, 0], cur[:, 0])
+    assert torch.equal(t_cur[6:], cur[6:]) and torch.equal(t_action[6:], action[6:])
+    assert torch.allclose(t_action[:6, 0:2], t_action[:6, 3:5])  # placed where picked
+    assert (t_action[:6, 0:2] - action[:6, 0:2]).norm(dim=1).max() < grid.metres_per_pixel()  # at the pick's pixel
+    turns = torch.remainder(t_action[:6, 5] - t_action[:6, 2] + math.pi, 2 * math.pi) - math.pi
+    assert turns.abs().min() > 0 and len(torch.unique(turns)) == 6
+    side = crop_pixels(0.06, grid.metres_per_pixel())
+    for i in range(6):
+        r, c = (int(v) for v in grid.to_pixel(action[i:i + 1, 0:2])[0].round())
+        window = torch.zeros(32, 32, dtype=torch.bool)
+        window[r - side // 2:r + side // 2 + 1, c - side // 2:c + side // 2 + 1] = True
+        # outside the window around the pick the subgoal is the observation with the object gone
+        gone = torch.where(seg_prev[i, 1] == 7, cur[i, 1], prev[i, 1])
+        assert torch.equal(t_cur[i, 1][:, ~window], gone[:, ~window])
+        # inside it the object reappears, about as large, around the pick
+        on = torch.nonzero((t_cur[i, 1] != gone).any(dim=0)).float()
+        assert 5 <= len(on) <= 14 and (on.mean(dim=0) - torch.tensor([r, c]).float()).norm() <= 1.5
+
+
 def test_random_colours_recolour_observation_and_subgoal_alike():
     from agents.top_view_maps import random_colours
 
