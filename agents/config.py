@@ -616,6 +616,8 @@ class LowLevelConfig(ConfigBase):
       segmentation), `stack_augment` the share of pick-and-place samples turned into a placement
       onto a copy of another object (`random_stacks`, the top view only), `turn_in_place_augment`
       the share replaced by a turn of the moved object in place (`random_turns_in_place`);
+      `reverse_check` (when acting): pick and place swapped where the pick map read from the
+      subgoal back to the observation prefers it (`TopViewMaps.reverse_checked`);
     - "cross-attention" (§E.2: a ViT on each image, observation tokens querying subgoal tokens;
       `patch_size`, `dim`, `heads`, `encoder_layers`, `fusion_blocks`);
     - "conv-keypoints" (early fusion through a CNN of `conv_channels`, read out as `keypoints`
@@ -647,6 +649,7 @@ class LowLevelConfig(ConfigBase):
     object_colour_augment: float = 0.0  # as checkpoints saved before it existed; cpu-small recolours objects
     stack_augment: float = 0.0
     turn_in_place_augment: float = 0.0
+    reverse_check: bool = False  # as checkpoints saved before it existed; cpu-small checks
     num_views: int = 2
     image_size: int = 128
     patch_size: int = 16

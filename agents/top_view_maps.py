@@ -439,6 +439,25 @@ class TopViewMaps(nn.Module):
         return MapOutput(features, pick_logits, pick_rc, self.place_logits(features, pick_rc), self.top_view(obs_rgb),
                          self.top_view(goal_rgb) if self.goal_is_image else None)
 
+    def reverse_checked(self, obs_rgb, goal_rgb, end_effector, out: MapOutput, place_rc: torch.Tensor):
+        """(pick_rc, place_rc): the maps' pick and place, or the two swapped where the pick map read
+        both ways prefers the swap: the pair (a, b) scores log P(pick a | x, g) + log P(pick b | g, x),
+        the subgoal-to-observation reading (the pick-and-place played backwards, as
+        `random_reversals` trains it) picking where the forward one places. A head that takes the
+        object's new place for where it left (measured on held-out L3 demos, 3-8 % of primitives)
+        is then overruled by the other reading. Pushes are kept as read (a push is not reversible)."""
+        back = self(goal_rgb, obs_rgb, end_effector)
+
+        def logp(logits, rc):
+            lp = logits.flatten(1).log_softmax(dim=-1).view_as(logits)[:, None]
+            return sample_features(lp, self.grid, rc[:, None])[:, 0, 0]
+
+        pick_rc = out.pick_rc
+        kept = logp(out.pick_logits, pick_rc) + logp(back.pick_logits, place_rc)
+        swapped = logp(out.pick_logits, place_rc) + logp(back.pick_logits, pick_rc)
+        swap = ((swapped > kept) & (end_effector.to(pick_rc.device) == 0))[:, None]
+        return torch.where(swap, place_rc, pick_rc), torch.where(swap, pick_rc, place_rc)
+
     def training_forward(self, obs_rgb, goal_rgb, end_effector, action, generator=None):
         """The maps of a training batch: the samples augmented as the config says (in training
         mode), the place stream given the demonstrated pick. Returns (out, action, pick_rc,

@@ -83,10 +83,11 @@ def test_bilinear_target_and_refined_argmax_recover_sub_pixel_positions():
 
 # ------------------------------------------------------------------------------ the heads
 def config(head: str, **overrides) -> LowLevelConfig:
-    """`head` is a registered head, or "<head>+rotated-crops" (the head with `turn="rotated-crops"`)."""
-    head, _, turn = head.partition("+")
-    if turn:
-        overrides["turn"] = turn
+    """`head` is a registered head, or "<head>+rotated-crops" (the head with `turn="rotated-crops"`),
+    "<head>+reverse-check" (with `reverse_check`)."""
+    head, *options = head.split("+")
+    for option in options:
+        overrides.update({"reverse_check": True} if option == "reverse-check" else {"turn": option})
     return LowLevelConfig.from_preset("cpu-tiny", head=head, encoder="top-view-maps", **overrides)
 
 
@@ -177,7 +178,7 @@ def test_head_learns_where_to_pick_and_place_on_held_out_squares(head):
     assert pick.median() < 1.5 and place.median() < 1.5, (pick.median(), place.median())
 
 
-@pytest.mark.parametrize("head", HEAD_VARIANTS)
+@pytest.mark.parametrize("head", [*HEAD_VARIANTS, "gcbc+reverse-check", "dp+reverse-check"])
 def test_actions_never_leave_the_workspace(head):
     """Untrained, on noise, on a subgoal identical to the observation: every pick and place is on
     the workspace, finite, and the same for the same input."""
@@ -389,6 +390,33 @@ def test_random_turns_in_place_turn_the_moved_object_about_the_pick():
         # inside it the object reappears, about as large, around the pick
         on = torch.nonzero((t_cur[i, 1] != gone).any(dim=0)).float()
         assert 5 <= len(on) <= 14 and (on.mean(dim=0) - torch.tensor([r, c]).float()).norm() <= 1.5
+
+
+def test_reverse_check_swaps_a_pick_and_place_the_backward_reading_disagrees_with():
+    from agents.top_view_maps import MapOutput, TopViewMaps
+
+    class ReadMaps(TopViewMaps):
+        """Maps whose readings are given: the forward one picks b (a close second: a), the
+        backward one (subgoal to observation) picks b, where the object is in the subgoal."""
+
+        def forward(self, obs_rgb, goal_rgb, end_effector, pick_rc=None):
+            logits = torch.full((2, 32, 32), -5.0)
+            if obs_rgb is OBS:
+                logits[:, 10, 20], logits[:, 10, 8] = 2.0, 1.5
+            else:
+                logits[:, 10, 20] = 3.0
+            pick = refined_argmax(logits)
+            return MapOutput(None, logits, pick, logits, None, None)
+
+    OBS, GOAL = torch.zeros(2, 2, 3, 32, 32, dtype=torch.uint8), torch.ones(2, 2, 3, 32, 32, dtype=torch.uint8)
+    maps = ReadMaps(config("gcbc"))
+    ee = torch.tensor([0, 1])
+    out = maps(OBS, GOAL, ee)
+    place = torch.tensor([[10.0, 8.0], [10.0, 8.0]])
+    pick_rc, place_rc = maps.reverse_checked(OBS, GOAL, ee, out, place)
+    # the pick-and-place is swapped to (a, b); the push is kept as read
+    assert torch.allclose(pick_rc[0], torch.tensor([10.0, 8.0]), atol=0.1) and torch.allclose(place_rc[0], out.pick_rc[0])
+    assert torch.equal(pick_rc[1], out.pick_rc[1]) and torch.equal(place_rc[1], place[1])
 
 
 def test_random_colours_recolour_observation_and_subgoal_alike():

@@ -117,11 +117,11 @@ class MapDP(nn.Module):
         self.denoiser = mlp([inputs] + [cfg.dp_hidden] * (cfg.dp_layers - 1) + [out_dim])
         self.turn = MapTurn(cfg, self.maps) if cfg.turn == "rotated-crops" else None
 
-    def _condition(self, out, place_rc, end_effector, normalizer: ActionNormalizer):
+    def _condition(self, pick_rc, place_rc, features, end_effector, normalizer: ActionNormalizer):
         grid = self.maps.grid
-        points = torch.stack([out.pick_rc, place_rc], dim=1).detach()  # (B, 2, 2)
+        points = torch.stack([pick_rc, place_rc], dim=1).detach()  # (B, 2, 2)
         positions = grid.to_table(points).flatten(1)  # x0, y0, x1, y1: the normaliser's linear dims
-        at = sample_features(out.features, grid, points).flatten(1)
+        at = sample_features(features, grid, points).flatten(1)
         one_hot = F.one_hot(end_effector, self.cfg.num_end_effectors).to(at.dtype)
         return torch.cat([normalizer.normalize_positions(positions), at, one_hot], dim=1)
 
@@ -153,7 +153,8 @@ class MapDP(nn.Module):
         # the condition of acting: the maps' own picks and places (the place map was given the
         # demonstrated pick, as when acting it is given its own)
         out.pick_rc = refined_argmax(out.pick_logits)
-        condition = self._condition(out, refined_argmax(out.place_logits), end_effector, normalizer)
+        condition = self._condition(out.pick_rc, refined_argmax(out.place_logits), out.features, end_effector,
+                                    normalizer)
         diffusion_loss = self.diffusion.loss(self._denoiser(out.features, condition, normalizer),
                                              normalizer.normalize(action), generator)
         loss = diffusion_loss + self.cfg.map_loss_weight * map_loss + self.cfg.yaw_loss_weight * turn_loss
@@ -162,7 +163,10 @@ class MapDP(nn.Module):
     def act(self, obs_rgb, goal_rgb, end_effector, normalizer: ActionNormalizer, generator=None):
         end_effector = check_end_effector(end_effector.to(obs_rgb.device), obs_rgb.shape[0], self.cfg.num_end_effectors)
         out = self.maps(obs_rgb, goal_rgb, end_effector)
-        condition = self._condition(out, refined_argmax(out.place_logits), end_effector, normalizer)
+        pick_rc, place_rc = out.pick_rc, refined_argmax(out.place_logits)
+        if self.cfg.reverse_check:
+            pick_rc, place_rc = self.maps.reverse_checked(obs_rgb, goal_rgb, end_effector, out, place_rc)
+        condition = self._condition(pick_rc, place_rc, out.features, end_effector, normalizer)
         z = self.diffusion.sample(self._denoiser(out.features, condition, normalizer), obs_rgb.shape[0],
                                   obs_rgb.device, generator)
         action = normalizer.denormalize(z)

@@ -87,15 +87,17 @@ class MapGCBC(nn.Module):
     def act(self, obs_rgb, goal_rgb, end_effector, normalizer: ActionNormalizer = None, generator=None):
         grid = self.maps.grid
         out = self.maps(obs_rgb, goal_rgb, end_effector)
-        place_rc = refined_argmax(out.place_logits)
-        grasp_logits, at = self._grasp_logits_and_at(out, out.pick_rc, place_rc)
+        pick_rc, place_rc = out.pick_rc, refined_argmax(out.place_logits)
+        if self.cfg.reverse_check and self.maps.goal_is_image:
+            pick_rc, place_rc = self.maps.reverse_checked(obs_rgb, goal_rgb, end_effector, out, place_rc)
+        grasp_logits, at = self._grasp_logits_and_at(out, pick_rc, place_rc)
         yaw0 = self.grasp_bins.angle(grasp_logits.argmax(dim=1))
         if self.cfg.turn == "rotated-crops":
-            turn = self.turn_yaw.read(out, out.pick_rc, place_rc)
+            turn = self.turn_yaw.read(out, pick_rc, place_rc)
         else:
             turn = self.turn_bins.angle(self.turn_yaw(at.flatten(1)).argmax(dim=1))
         yaw1 = wrap_angle(yaw0 + turn)
-        p0, p1 = grid.to_table(out.pick_rc), grid.to_table(place_rc)
+        p0, p1 = grid.to_table(pick_rc), grid.to_table(place_rc)
         return torch.cat([p0, yaw0[:, None], p1, yaw1[:, None]], dim=1)
 
 
