@@ -905,6 +905,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         ),
         "low_level": dict(
             encoder="top-view-maps", map_channels=(16, 32, 64), turn="rotated-crops", turn_centre="changed-centroid",
+            object_colour_augment=0.5, reverse_check=True,
             patch_size=8, dim=128, encoder_layers=2, heads=4, fusion_blocks=2,
             mlp_hidden=256, dp_hidden=256, dp_layers=4, dp_prediction_type="sample",
             optim=dict(lr=1e-3, warmup_steps=50, total_steps=600, batch_size=16),

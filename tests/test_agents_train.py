@@ -159,6 +159,27 @@ def test_each_stage_loss_falls(dataset, batch, stage, head):
         assert not torch.equal(policy.planner_ema.module.null_token, policy.planner.null_token)
 
 
+def test_low_level_stage_reads_the_segmentation_its_augmentations_need(dataset):
+    """The low-level stage's samples carry both segmentations and the object table, and a head
+    with every segmentation augmentation on trains on them (changing the images it sees)."""
+    fields = CoTDiffusionPolicy.STAGE_FIELDS["low-level"]
+    samples = dataset.with_fields(**fields)
+    batch = collate([samples[i] for i in range(len(samples))])
+    assert {"seg_prev", "seg_cur", "objects"} <= set(batch)
+    on = {"low_level.object_colour_augment": 1.0, "low_level.stack_augment": 1.0,
+          "low_level.turn_in_place_augment": 1.0}
+    policy = make_policy(dataset, **on)
+    policy.set_stage("low-level")
+    policy.train()
+    seen = []
+    head_loss = policy.low_level.head.loss
+    policy.low_level.head.loss = lambda obs, goal, *a, **k: seen.append((obs, goal)) or head_loss(obs, goal, *a, **k)
+    loss, _ = policy(batch, "low-level", generator=torch.Generator().manual_seed(0))
+    assert torch.isfinite(loss)
+    obs, goal = seen[0]
+    assert not torch.equal(obs, batch["x_prev"]) and not torch.equal(goal, batch["x_cur"])
+
+
 def test_planner_stage_leaves_the_alignment_module_alone(dataset, batch):
     policy = make_policy(dataset)
     before = {k: v.clone() for k, v in policy.alignment.state_dict().items()}
