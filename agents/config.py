@@ -618,6 +618,10 @@ class LowLevelConfig(ConfigBase):
       the share replaced by a turn of the moved object in place (`random_turns_in_place`);
       `reverse_check` (when acting): pick and place swapped where the pick map read from the
       subgoal back to the observation prefers it (`TopViewMaps.reverse_checked`);
+      `failed_pick_radius_m` (when acting): no pick is proposed within this many metres of a pick
+      that failed on the scene as it is (a primitive that moved nothing: the agents keep the
+      list, `agents.low_level.FailedPicks`), so a retry takes the maps' next-best pick instead of
+      repeating the failed one (0: off);
     - "cross-attention" (§E.2: a ViT on each image, observation tokens querying subgoal tokens;
       `patch_size`, `dim`, `heads`, `encoder_layers`, `fusion_blocks`);
     - "conv-keypoints" (early fusion through a CNN of `conv_channels`, read out as `keypoints`
@@ -650,6 +654,7 @@ class LowLevelConfig(ConfigBase):
     stack_augment: float = 0.0
     turn_in_place_augment: float = 0.0
     reverse_check: bool = False  # as checkpoints saved before it existed; cpu-small checks
+    failed_pick_radius_m: float = 0.0  # as checkpoints saved before it existed; the CPU presets retry elsewhere
     num_views: int = 2
     image_size: int = 128
     patch_size: int = 16
@@ -684,6 +689,8 @@ class LowLevelConfig(ConfigBase):
         for name in ("object_colour_augment", "stack_augment", "turn_in_place_augment"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 self._fail(name, f"must be a share in [0, 1], got {getattr(self, name)!r}")
+        if self.failed_pick_radius_m < 0:
+            self._fail("failed_pick_radius_m", f"must be >= 0 (0: off), got {self.failed_pick_radius_m!r}")
         if not self.conv_channels or not all(c > 0 for c in self.conv_channels):
             self._fail("conv_channels", f"must be positive ints, got {self.conv_channels!r}")
         if self.encoder == "conv-keypoints" and any(c % 8 for c in self.conv_channels):
@@ -877,7 +884,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             optim=dict(lr=1e-3, warmup_steps=10, total_steps=200, batch_size=8),
         ),
         "low_level": dict(
-            encoder="top-view-maps", map_channels=(16, 32), conv_channels=(16, 32),
+            encoder="top-view-maps", map_channels=(16, 32), conv_channels=(16, 32), failed_pick_radius_m=0.03,
             patch_size=8, dim=32, encoder_layers=1, heads=2, fusion_blocks=1,
             mlp_layers=3, mlp_hidden=64, dp_hidden=64, dp_layers=3, dp_train_timesteps=50,
             dp_inference_steps=8, dp_prediction_type="sample",
@@ -905,7 +912,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         ),
         "low_level": dict(
             encoder="top-view-maps", map_channels=(16, 32, 64), turn="rotated-crops", turn_centre="changed-centroid",
-            object_colour_augment=0.5, reverse_check=True,
+            object_colour_augment=0.5, reverse_check=True, failed_pick_radius_m=0.02,
             patch_size=8, dim=128, encoder_layers=2, heads=4, fusion_blocks=2,
             mlp_hidden=256, dp_hidden=256, dp_layers=4, dp_prediction_type="sample",
             optim=dict(lr=1e-3, warmup_steps=50, total_steps=600, batch_size=16),

@@ -28,6 +28,53 @@ from agents.heads import HEADS
 from agents.normalizer import ActionNormalizer
 from agents.planner import load_checkpoint, save_checkpoint
 from agents.top_view_maps import TopViewGrid, random_object_colours, random_stacks, random_turns_in_place
+from cotd_maniskill.residual import rgb_changed
+
+
+class FailedPicks:
+    """The picks that failed on the scene as it is, for a closed loop to retry elsewhere: a
+    primitive after which the top view did not change (nothing at the pick, unreachable, a missed
+    grasp) is added when the next observation arrives; any change of the scene clears the list.
+    The same rule as the policies' "reached" count (the dataset's changed-pixel rule, at least
+    `min_pixels` changed pixels).
+
+        failed = FailedPicks(top_view_index=1)
+        failed.observe(rgb)                                    # before each action
+        action = low_level.act(rgb[None], goal[None], ee, failed_picks=failed.tensor())
+        failed.acted(rgb, action[0])
+    """
+
+    def __init__(self, top_view_index: int, min_pixels: int = 4):
+        self.top_view_index, self.min_pixels = top_view_index, min_pixels
+        self.reset()
+
+    def reset(self):
+        self.picks: list[torch.Tensor] = []
+        self._last: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    def changed(self, before: torch.Tensor, after: torch.Tensor) -> bool:
+        """Whether the top view of two observations (V, 3, H, W) uint8 differs."""
+        v = self.top_view_index
+        return int(rgb_changed(before[v], after[v]).sum()) >= self.min_pixels
+
+    def observe(self, rgb: torch.Tensor) -> None:
+        """The observation (V, 3, H, W) uint8 the next action is for: the last action's pick is
+        a failed one if it left this scene unchanged."""
+        if self._last is not None:
+            before, pick = self._last
+            if self.changed(before, rgb):
+                self.picks = []
+            else:
+                self.picks.append(pick)
+        self._last = None
+
+    def acted(self, rgb: torch.Tensor, action: torch.Tensor) -> None:
+        """The action (6,) taken on the observation `rgb`."""
+        self._last = (rgb, torch.as_tensor(action)[:2].detach().float().cpu())
+
+    def tensor(self, device: str | torch.device = "cpu") -> torch.Tensor | None:
+        """(1, K, 2) table x, y of the failed picks, or None where there are none."""
+        return torch.stack(self.picks)[None].to(device) if self.picks else None
 
 
 class LowLevelPolicy(nn.Module):
@@ -72,11 +119,15 @@ class LowLevelPolicy(nn.Module):
 
     @torch.no_grad()
     def act(self, obs_rgb: torch.Tensor, goal_rgb: torch.Tensor, end_effector: torch.Tensor,
-            generator: torch.Generator | None = None) -> torch.Tensor:
+            generator: torch.Generator | None = None, failed_picks: torch.Tensor | None = None) -> torch.Tensor:
         """The primitive action (B, action_dim) in world units (positions on the workspace or
-        the data range, yaw in [-pi, pi]). `generator` seeds the `dp` head's sampling."""
+        the data range, yaw in [-pi, pi]). `generator` seeds the `dp` head's sampling.
+        `failed_picks` (B, K, 2) table x, y (NaN rows: none; `FailedPicks.tensor`): picks that
+        failed on this scene, which the heads on the top-view maps do not propose again (within
+        `cfg.failed_pick_radius_m`); the vector heads have no next-best action and ignore them."""
         self._check_pair(obs_rgb, goal_rgb)
-        return self.head.act(obs_rgb, goal_rgb, end_effector, self.normalizer, generator=generator)
+        return self.head.act(obs_rgb, goal_rgb, end_effector, self.normalizer, generator=generator,
+                             failed_picks=failed_picks)
 
     def save_pretrained(self, path: str | Path) -> Path:
         return save_checkpoint(self, path)
@@ -86,4 +137,4 @@ class LowLevelPolicy(nn.Module):
         return load_checkpoint(cls, LowLevelConfig, path, device)
 
 
-__all__ = ["HEADS", "LowLevelConfig", "LowLevelPolicy"]
+__all__ = ["HEADS", "FailedPicks", "LowLevelConfig", "LowLevelPolicy"]

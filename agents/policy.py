@@ -57,7 +57,7 @@ from agents.alignment import AlignmentModel
 from agents.config import PART_CONFIGS, CoTDiffusionConfig
 from agents.ema import make_ema
 from agents.grounding import planner_maps, prompt_slots
-from agents.low_level import LowLevelPolicy
+from agents.low_level import FailedPicks, LowLevelPolicy
 from agents.planner import VisualPlanner, forward_backward_batch, planner_condition
 from agents.sampling import sample
 from cotd_maniskill.residual import rgb_changed
@@ -220,7 +220,8 @@ class CoTDiffusionPolicy(nn.Module):
         with torch.no_grad():
             prompt_tokens, prompt_mask = self.alignment.encoder.encode_prompt([prompt])
         self._loop = {"prompt": prompt, "prompt_tokens": prompt_tokens, "prompt_mask": prompt_mask, "obs0": None,
-                      "rgb0": None, "generator": generator, "subgoals": 0, "reached": 0, "last_rgb": None}
+                      "rgb0": None, "generator": generator, "subgoals": 0, "reached": 0, "last_rgb": None,
+                      "failed_picks": FailedPicks(self.cfg.low_level.top_view_index)}
         self.last_subgoal, self.last_info = None, {}
         if obs is not None:
             o = self._observation(obs)
@@ -307,7 +308,11 @@ class CoTDiffusionPolicy(nn.Module):
             return None
         cond, cond_mask = planner_condition(loop["prompt_tokens"], loop["prompt_mask"], z)
         subgoal = self.subgoal(o["rgb"], cond, cond_mask, generator=loop["generator"], spatial=spatial)
-        action = self.low_level.act(o["rgb"], subgoal, o["end_effector"], generator=loop["generator"])
+        failed = loop["failed_picks"]
+        failed.observe(o["rgb"][0])
+        action = self.low_level.act(o["rgb"], subgoal, o["end_effector"], generator=loop["generator"],
+                                    failed_picks=failed.tensor(self.device))
+        failed.acted(o["rgb"][0], action[0])
         loop["subgoals"] += 1
         loop["last_rgb"] = o["rgb"]
         self.last_subgoal = subgoal[0]

@@ -430,10 +430,26 @@ class TopViewMaps(nn.Module):
                        gaussian_at(pick_rc, self.map_size).to(features.dtype)], dim=1)
         return self._masked(self.place(x)[:, 0])
 
-    def forward(self, obs_rgb, goal_rgb, end_effector, pick_rc: torch.Tensor | None = None) -> MapOutput:
-        """The maps; the place stream is given `pick_rc` (teacher forcing) or the predicted pick."""
+    def without_failed_picks(self, pick_logits: torch.Tensor, failed_picks: torch.Tensor | None) -> torch.Tensor:
+        """`pick_logits` (B, H, W) masked within `cfg.failed_pick_radius_m` of each of `failed_picks`
+        (B, K, 2) table x, y (NaN rows: none), the picks that failed on this very scene; a sample
+        whose every workspace pixel would be masked keeps its logits."""
+        radius = self.cfg.failed_pick_radius_m
+        if failed_picks is None or failed_picks.shape[1] == 0 or radius <= 0:
+            return pick_logits
+        rc = self.grid.to_pixel(failed_picks.to(pick_logits.device, torch.float32))  # NaN stays NaN
+        pixels = torch.arange(self.map_size, device=pick_logits.device, dtype=rc.dtype)
+        d2 = ((pixels[:, None] - rc[..., 0, None, None]) ** 2 + (pixels[None, :] - rc[..., 1, None, None]) ** 2)
+        near = (d2 <= (radius / self.grid.metres_per_pixel()) ** 2).any(dim=1)  # (B, H, W)
+        keep = (self.grid.mask & ~near).flatten(1).any(dim=1)[:, None, None]
+        return pick_logits.masked_fill(near & keep, MASKED)
+
+    def forward(self, obs_rgb, goal_rgb, end_effector, pick_rc: torch.Tensor | None = None,
+                failed_picks: torch.Tensor | None = None) -> MapOutput:
+        """The maps; the place stream is given `pick_rc` (teacher forcing) or the predicted pick,
+        the best away from `failed_picks` (`without_failed_picks`)."""
         features = self.encode(obs_rgb, goal_rgb, end_effector)
-        pick_logits = self._masked(self.pick(features)[:, 0])
+        pick_logits = self.without_failed_picks(self._masked(self.pick(features)[:, 0]), failed_picks)
         if pick_rc is None:
             pick_rc = refined_argmax(pick_logits)
         return MapOutput(features, pick_logits, pick_rc, self.place_logits(features, pick_rc), self.top_view(obs_rgb),

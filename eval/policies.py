@@ -247,7 +247,8 @@ class CoTDiffusionAgent(Agent):
 
 class OracleSubgoalAgent(Agent):
     """The oracle's next keyframe as the subgoal; the learned low-level head (or the oracle's
-    own primitive, `low_level=None`) acts towards it. The keyframe is made in `twin`, an env of
+    own primitive, `low_level=None`) acts towards it, away from the picks that already failed on
+    the scene as it is (`agents.low_level.FailedPicks`). The keyframe is made in `twin`, an env of
     the same task, level and size, reset with the same seed and set to the evaluated env's state."""
 
     def __init__(self, twin, low_level_policy=None):
@@ -255,13 +256,18 @@ class OracleSubgoalAgent(Agent):
         self.twin = twin
         self.policy = low_level_policy
         if low_level_policy is not None:
+            from agents.low_level import FailedPicks  # torch models: only when a run is loaded
+
             self.views = tuple(low_level_policy.cfg.data.views)
+            self.failed_picks = FailedPicks(low_level_policy.low_level.cfg.top_view_index)
 
     def reset(self, env, seed: int) -> None:
         super().reset(env, seed)
         self.twin.reset(seed=seed)
         device = self.policy.device if self.policy is not None else "cpu"
         self.generator = torch.Generator(device=device).manual_seed(int(seed))
+        if self.policy is not None:
+            self.failed_picks.reset()
 
     def act(self, env) -> dict | None:
         base = env.unwrapped
@@ -280,9 +286,11 @@ class OracleSubgoalAgent(Agent):
         obs = observe(base, self.views)
         device = self.policy.device
         ee = torch.tensor([obs["end_effector"]], device=device)
+        self.failed_picks.observe(obs["rgb"])
         with torch.no_grad():
             action = self.policy.low_level.act(obs["rgb"][None].to(device), self.last_subgoal[None].to(device), ee,
-                                               generator=self.generator)
+                                               generator=self.generator, failed_picks=self.failed_picks.tensor(device))
+        self.failed_picks.acted(obs["rgb"], action[0])
         return to_primitive(action[0].float().cpu().numpy())
 
 

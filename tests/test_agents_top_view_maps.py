@@ -14,7 +14,7 @@ from agents.config import DEFAULT_WORKSPACE, LowLevelConfig
 from agents.heads import HEADS
 from agents.low_level import LowLevelPolicy
 from agents.rotated_crops import crop_pixels
-from agents.top_view_maps import bilinear_target, refined_argmax
+from agents.top_view_maps import TopViewMaps, bilinear_target, refined_argmax
 from cotd_maniskill.top_view import pixel_to_table, table_to_pixel, top_metres_per_pixel, workspace_pixel_mask
 from cotd_maniskill.workspace import WORKSPACE
 
@@ -393,7 +393,7 @@ def test_random_turns_in_place_turn_the_moved_object_about_the_pick():
 
 
 def test_reverse_check_swaps_a_pick_and_place_the_backward_reading_disagrees_with():
-    from agents.top_view_maps import MapOutput, TopViewMaps
+    from agents.top_view_maps import MapOutput
 
     class ReadMaps(TopViewMaps):
         """Maps whose readings are given: the forward one picks b (a close second: a), the
@@ -440,3 +440,58 @@ def test_random_colours_recolour_observation_and_subgoal_alike():
     # the same recolouring on both: pixels that were equal stay equal, the changed ones change
     assert torch.equal(r_prev == r_cur, (prev == cur) | (r_prev == r_cur))
     assert ((prev != cur).any(dim=2) == (r_prev != r_cur).any(dim=2)).float().mean() > 0.99
+
+
+def test_a_failed_pick_is_not_proposed_again_and_only_its_own_sample_moves():
+    torch.manual_seed(0)
+    maps = TopViewMaps(config("gcbc")).eval()
+    obs, goal = torch.randint(0, 255, (2, 2, 2, 3, 32, 32), dtype=torch.uint8)
+    ee = torch.tensor([0, 0])
+    with torch.no_grad():
+        first = maps(obs, goal, ee)
+        failed = maps.grid.to_table(first.pick_rc)[:, None].clone()
+        failed[1] = float("nan")  # the second sample has no failed pick
+        retry = maps(obs, goal, ee, failed_picks=failed)
+    radius_px = maps.cfg.failed_pick_radius_m / maps.grid.metres_per_pixel()
+    assert radius_px > 1
+    assert (retry.pick_rc[0] - first.pick_rc[0]).norm() > radius_px
+    assert torch.equal(retry.pick_rc[1], first.pick_rc[1])
+    assert maps.grid.mask[retry.pick_rc[0].round().long()[0], retry.pick_rc[0].round().long()[1]]
+    off = maps.without_failed_picks(first.pick_logits, None)
+    assert torch.equal(off, first.pick_logits)
+    # a radius that would mask the whole workspace masks nothing
+    wide = TopViewMaps(config("gcbc", failed_pick_radius_m=5.0))
+    assert torch.equal(wide.without_failed_picks(first.pick_logits, failed), first.pick_logits)
+
+
+def test_failed_picks_gather_while_the_scene_stays_and_clear_when_it_changes():
+    from agents.low_level import FailedPicks
+
+    scene = torch.full((2, 3, 16, 16), 100, dtype=torch.uint8)
+    moved = scene.clone()
+    moved[1, :, 4:8, 4:8] = 200
+    failed = FailedPicks(top_view_index=1)
+    failed.observe(scene)
+    assert failed.tensor() is None
+    failed.acted(scene, torch.tensor([0.1, 0.2, 0.0, 0.3, 0.4, 0.0]))
+    failed.observe(scene)  # nothing changed: the pick failed
+    failed.acted(scene, torch.tensor([0.0, -0.1, 0.0, 0.3, 0.4, 0.0]))
+    failed.observe(scene)
+    assert torch.allclose(failed.tensor(), torch.tensor([[[0.1, 0.2], [0.0, -0.1]]]))
+    failed.acted(scene, torch.tensor([0.05, 0.05, 0.0, 0.3, 0.4, 0.0]))
+    failed.observe(moved)  # the last primitive moved something
+    assert failed.tensor() is None
+    failed.reset()
+    assert failed.tensor() is None and failed.picks == []
+
+
+@pytest.mark.parametrize("head", ["gcbc", "dp"])
+def test_heads_act_away_from_a_failed_pick(head):
+    torch.manual_seed(0)
+    policy = LowLevelPolicy(config(head)).eval()
+    prev, cur, action = moved_squares(2)
+    policy.normalizer.fit(action)
+    ee = torch.zeros(2, dtype=torch.long)
+    first = policy.act(prev, cur, ee, generator=torch.Generator().manual_seed(0))
+    retry = policy.act(prev, cur, ee, generator=torch.Generator().manual_seed(0), failed_picks=first[:, None, :2])
+    assert ((retry[:, :2] - first[:, :2]).norm(dim=1) > 0.5 * policy.cfg.failed_pick_radius_m).all()

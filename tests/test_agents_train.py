@@ -225,6 +225,25 @@ def test_reset_and_act_give_an_action_then_stop_when_done(dataset, done_from):
         policy.act({**obs_of(sample), "rgb": sample["x_cur"][:1]})
 
 
+def test_act_does_not_repeat_a_pick_that_moved_nothing(dataset):
+    """The scene unchanged after an action (the primitive failed): the next pick is elsewhere;
+    a changed scene forgets the failed picks."""
+    policy = make_policy(dataset)
+    with torch.no_grad():
+        done_bias(policy)[0] = -50.0
+    sample = dataset[0]
+    policy.reset(sample["prompt"], obs_of(sample, "0"))
+    first = policy.act(obs_of(sample, "prev"))
+    second = policy.act(obs_of(sample, "prev"))
+    assert np.linalg.norm(second[:2] - first[:2]) > policy.cfg.low_level.failed_pick_radius_m
+    assert len(policy._loop["failed_picks"].picks) == 1
+    moved = obs_of(sample, "prev")
+    moved["rgb"] = moved["rgb"].clone()
+    moved["rgb"][:, :, 10:14, 10:14] = 255 - moved["rgb"][:, :, 10:14, 10:14]  # something moved
+    assert policy.act(moved) is not None
+    assert policy._loop["failed_picks"].picks == []
+
+
 def test_act_stops_after_max_subgoals_and_repeats_with_the_seed(dataset):
     policy = make_policy(dataset, **{"inference.max_subgoals": 1})
     with torch.no_grad():

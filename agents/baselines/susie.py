@@ -32,7 +32,7 @@ from torch import nn
 from agents.config import CoTDiffusionConfig, PlannerConfig, PromptEncoderConfig
 from agents.ema import make_ema
 from agents.encoder import Prompt, PromptEncoder
-from agents.low_level import LowLevelPolicy
+from agents.low_level import FailedPicks, LowLevelPolicy
 from agents.planner import VisualPlanner
 from agents.policy import STAGE_FIELDS, CoTDiffusionPolicy
 from agents import samplers
@@ -125,7 +125,8 @@ class SuSIEPolicy(CoTDiffusionPolicy):
         generator.manual_seed(self.cfg.inference.seed if seed is None else int(seed))
         with torch.no_grad():
             tokens, mask = self.acting_planner.encode_text([prompt])
-        self._loop = {"cond": tokens, "cond_mask": mask.bool(), "generator": generator, "subgoals": 0}
+        self._loop = {"cond": tokens, "cond_mask": mask.bool(), "generator": generator, "subgoals": 0,
+                      "failed_picks": FailedPicks(self.cfg.low_level.top_view_index)}
         self.last_subgoal, self.last_info = None, {}
 
     @torch.no_grad()
@@ -141,7 +142,11 @@ class SuSIEPolicy(CoTDiffusionPolicy):
             return None
         o = self._observation(obs)
         subgoal = self.subgoal(o["rgb"], loop["cond"], loop["cond_mask"], generator=loop["generator"])
-        action = self.low_level.act(o["rgb"], subgoal, o["end_effector"], generator=loop["generator"])
+        failed = loop["failed_picks"]
+        failed.observe(o["rgb"][0])
+        action = self.low_level.act(o["rgb"], subgoal, o["end_effector"], generator=loop["generator"],
+                                    failed_picks=failed.tensor(self.device))
+        failed.acted(o["rgb"][0], action[0])
         loop["subgoals"] += 1
         self.last_subgoal = subgoal[0]
         self.last_info.update(done=False, subgoals=loop["subgoals"])

@@ -95,7 +95,8 @@ class VectorDP(nn.Module):
         loss = self.diffusion.loss(self._denoiser(feature), normalizer.normalize(action), generator)
         return loss, {"loss": loss.item()}
 
-    def act(self, obs_rgb, goal_rgb, end_effector, normalizer: ActionNormalizer, generator=None):
+    def act(self, obs_rgb, goal_rgb, end_effector, normalizer: ActionNormalizer, generator=None, failed_picks=None):
+        """`failed_picks` is not used: the vector feature has no map to mask."""
         feature = self.feature(obs_rgb, goal_rgb, end_effector)
         z = self.diffusion.sample(self._denoiser(feature), feature.shape[0], feature.device, generator)
         return normalizer.denormalize(z)
@@ -160,9 +161,9 @@ class MapDP(nn.Module):
         loss = diffusion_loss + self.cfg.map_loss_weight * map_loss + self.cfg.yaw_loss_weight * turn_loss
         return loss, {"loss": loss.item(), "diffusion_loss": diffusion_loss.item(), **info, **turn_info}
 
-    def act(self, obs_rgb, goal_rgb, end_effector, normalizer: ActionNormalizer, generator=None):
+    def act(self, obs_rgb, goal_rgb, end_effector, normalizer: ActionNormalizer, generator=None, failed_picks=None):
         end_effector = check_end_effector(end_effector.to(obs_rgb.device), obs_rgb.shape[0], self.cfg.num_end_effectors)
-        out = self.maps(obs_rgb, goal_rgb, end_effector)
+        out = self.maps(obs_rgb, goal_rgb, end_effector, failed_picks=failed_picks)
         pick_rc, place_rc = out.pick_rc, refined_argmax(out.place_logits)
         if self.cfg.reverse_check:
             pick_rc, place_rc = self.maps.reverse_checked(obs_rgb, goal_rgb, end_effector, out, place_rc)

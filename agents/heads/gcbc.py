@@ -9,7 +9,8 @@
   the full circle, classified from the features at both pixels (`cfg.turn` "bins") or by
   matching the observation's crop at the pick, turned by each bin's angle, with the subgoal's
   crop at the place ("rotated-crops", `agents.rotated_crops`). Acting: the refined argmax of
-  each map, the argmax bin of each yaw (the rotated-crops turn refined between bins).
+  each map (the pick away from the picks that failed on the same scene), the argmax bin of each
+  yaw (the rotated-crops turn refined between bins).
 """
 
 from __future__ import annotations
@@ -41,7 +42,8 @@ class VectorGCBC(nn.Module):
         loss = F.mse_loss(self.mlp(self.feature(obs_rgb, goal_rgb, end_effector)), normalizer.normalize(action))
         return loss, {"loss": loss.item()}
 
-    def act(self, obs_rgb, goal_rgb, end_effector, normalizer: ActionNormalizer, generator=None):
+    def act(self, obs_rgb, goal_rgb, end_effector, normalizer: ActionNormalizer, generator=None, failed_picks=None):
+        """`failed_picks` is not used: a regressor has no next-best action."""
         return normalizer.denormalize(self.mlp(self.feature(obs_rgb, goal_rgb, end_effector)))
 
 
@@ -84,9 +86,10 @@ class MapGCBC(nn.Module):
         return loss, {"loss": loss.item(), **info, "yaw_loss": yaw_loss.item(), "turn_loss": turn_loss.item(),
                       "turn_deg": turn_deg}
 
-    def act(self, obs_rgb, goal_rgb, end_effector, normalizer: ActionNormalizer = None, generator=None):
+    def act(self, obs_rgb, goal_rgb, end_effector, normalizer: ActionNormalizer = None, generator=None,
+            failed_picks=None):
         grid = self.maps.grid
-        out = self.maps(obs_rgb, goal_rgb, end_effector)
+        out = self.maps(obs_rgb, goal_rgb, end_effector, failed_picks=failed_picks)
         pick_rc, place_rc = out.pick_rc, refined_argmax(out.place_logits)
         if self.cfg.reverse_check and self.maps.goal_is_image:
             pick_rc, place_rc = self.maps.reverse_checked(obs_rgb, goal_rgb, end_effector, out, place_rc)
