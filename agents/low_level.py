@@ -31,12 +31,23 @@ from agents.top_view_maps import TopViewGrid, random_object_colours, random_stac
 from cotd_maniskill.residual import rgb_changed
 
 
+#: A top view with fewer changed pixels than this (the dataset's changed-pixel rule) is unchanged:
+#: the primitive between the two moved nothing.
+MOVED_MIN_PIXELS = 4
+
+
+def top_view_changed(before: torch.Tensor, after: torch.Tensor, top_view_index: int) -> bool:
+    """Whether the top view of two observations (..., V, 3, H, W) uint8 differs in at least
+    `MOVED_MIN_PIXELS` pixels."""
+    v = top_view_index
+    return int(rgb_changed(before[..., v, :, :, :], after[..., v, :, :, :]).sum()) >= MOVED_MIN_PIXELS
+
+
 class FailedPicks:
     """The picks that failed on the scene as it is, for a closed loop to retry elsewhere: a
     primitive after which the top view did not change (nothing at the pick, unreachable, a missed
     grasp) is added when the next observation arrives; any change of the scene clears the list.
-    The same rule as the policies' "reached" count (the dataset's changed-pixel rule, at least
-    `min_pixels` changed pixels).
+    The same rule as the policies' "reached" count (`top_view_changed`).
 
         failed = FailedPicks(top_view_index=1)
         failed.observe(rgb)                                    # before each action
@@ -44,25 +55,20 @@ class FailedPicks:
         failed.acted(rgb, action[0])
     """
 
-    def __init__(self, top_view_index: int, min_pixels: int = 4):
-        self.top_view_index, self.min_pixels = top_view_index, min_pixels
+    def __init__(self, top_view_index: int):
+        self.top_view_index = top_view_index
         self.reset()
 
     def reset(self):
         self.picks: list[torch.Tensor] = []
         self._last: tuple[torch.Tensor, torch.Tensor] | None = None
 
-    def changed(self, before: torch.Tensor, after: torch.Tensor) -> bool:
-        """Whether the top view of two observations (V, 3, H, W) uint8 differs."""
-        v = self.top_view_index
-        return int(rgb_changed(before[v], after[v]).sum()) >= self.min_pixels
-
     def observe(self, rgb: torch.Tensor) -> None:
         """The observation (V, 3, H, W) uint8 the next action is for: the last action's pick is
         a failed one if it left this scene unchanged."""
         if self._last is not None:
             before, pick = self._last
-            if self.changed(before, rgb):
+            if top_view_changed(before, rgb, self.top_view_index):
                 self.picks = []
             else:
                 self.picks.append(pick)
@@ -137,4 +143,4 @@ class LowLevelPolicy(nn.Module):
         return load_checkpoint(cls, LowLevelConfig, path, device)
 
 
-__all__ = ["HEADS", "FailedPicks", "LowLevelConfig", "LowLevelPolicy"]
+__all__ = ["HEADS", "FailedPicks", "LowLevelConfig", "LowLevelPolicy", "top_view_changed"]

@@ -57,10 +57,9 @@ from agents.alignment import AlignmentModel
 from agents.config import PART_CONFIGS, CoTDiffusionConfig
 from agents.ema import make_ema
 from agents.grounding import planner_maps, prompt_slots
-from agents.low_level import FailedPicks, LowLevelPolicy
+from agents.low_level import FailedPicks, LowLevelPolicy, top_view_changed
 from agents.planner import VisualPlanner, forward_backward_batch, planner_condition
 from agents.sampling import sample
-from cotd_maniskill.residual import rgb_changed
 
 STAGES = ("align", "planner", "low-level")
 #: The config part that holds each stage's optimiser (`<part>.optim`).
@@ -76,8 +75,6 @@ WEIGHTS_NAME = "model.safetensors"
 TOKENIZER_DIR = "tokenizer"
 NORMALIZER_NAME = "normalizer.json"
 SAMPLERS_NAME = "samplers.json"
-#: Changed top-view pixels that tell an executed primitive from one that moved nothing.
-REACHED_MIN_PIXELS = 4
 
 
 def check_stage(stage: str) -> str:
@@ -290,7 +287,8 @@ class CoTDiffusionPolicy(nn.Module):
         done_logit, progress = self.alignment.progress_head(z)
         spatial = None
         if loop["last_rgb"] is not None and (not cfg.inference.count_reached_only
-                                             or self._top_view_changed(loop["last_rgb"], o["rgb"])):
+                                             or top_view_changed(loop["last_rgb"], o["rgb"],
+                                                                 cfg.grounding.top_view_index)):
             loop["reached"] += 1
         if self.alignment.grounding is not None:
             spatial, grounded = self.grounding_maps(loop["rgb0"], o["rgb"], torch.tensor([loop["reached"]]),
@@ -318,12 +316,6 @@ class CoTDiffusionPolicy(nn.Module):
         self.last_subgoal = subgoal[0]
         self.last_info.update(done=False, subgoals=loop["subgoals"])
         return action[0].float().cpu().numpy()
-
-    def _top_view_changed(self, before: torch.Tensor, after: torch.Tensor) -> bool:
-        """Whether the top view changed between two observations (the dataset's changed-pixel rule,
-        at least `REACHED_MIN_PIXELS` pixels): the last primitive moved something."""
-        v = self.cfg.grounding.top_view_index
-        return int(rgb_changed(before[:, v], after[:, v]).sum()) >= REACHED_MIN_PIXELS
 
     @torch.no_grad()
     def subgoal(self, rgb: torch.Tensor, cond: torch.Tensor, cond_mask: torch.Tensor,
