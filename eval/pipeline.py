@@ -2,7 +2,9 @@
 
 1. demonstrations (`cotd_maniskill.gen_demos`): oracle episodes of one task at every size of
    the sweep, train level, into OUT/demos/train; a few held-out L1 episodes into OUT/demos/heldout;
-2. training (`agents.train`): every stage of CoTDiffusion at a small preset into OUT/run;
+2. training (`agents.train`): every stage of CoTDiffusion at a small preset into OUT/run, the
+   low-level head first and longest (`--low-level-steps`: it is cheap, and the upper-bound
+   line of step 4 is only as good as the head);
 3. subgoal quality (`eval.subgoal_quality`): generated subgoals vs the oracle's keyframes of
    the held-out episodes, per sampler, with latency, into OUT/subgoal_quality;
 4. the horizon sweep (`eval.horizon_sweep`): closed-loop success vs horizon at L1 for the
@@ -15,8 +17,9 @@ Every step resumes: a rerun skips the demonstrations, training and episodes alre
 an interrupted `make demo` continues where it stopped. The defaults are sized to finish in a
 few minutes on a 2-core machine; they show that every part works end to end, not what the
 method reaches: a cpu-tiny model trained for a few hundred steps on two dozen episodes at 32 px
-solves nothing in the closed loop, its low-level head on the oracle's subgoals solves some
-(1-2 of 4 episodes per size in runs here), and the oracle ceiling line is at 1. For real numbers: docs/results.md (the full-scale commands:
+solves nothing in the closed loop, its low-level head on the oracle's subgoals solves most
+(the same head alone on 20 size-1 episodes: 17/20, docs/results.md), and the oracle ceiling
+line is at 1. For real numbers: docs/results.md (the full-scale commands:
 README.md#commands).
 
     python -m eval.pipeline                         # the default: reasoning, sizes 1 2 3, cpu-tiny
@@ -32,7 +35,7 @@ import time
 from pathlib import Path
 
 DEFAULTS = dict(task="reasoning", sizes=(1, 2, 3), train_episodes=8, heldout_episodes=3, eval_episodes=4,
-                preset="cpu-tiny", steps=300, obs_res=32, workers=2)
+                preset="cpu-tiny", steps=300, low_level_steps=1000, obs_res=32, workers=2)
 
 
 def _step(title: str):
@@ -53,11 +56,14 @@ def parse_args(argv=None):
     p.add_argument("--eval-episodes", type=int, default=DEFAULTS["eval_episodes"], help="closed-loop episodes per size")
     p.add_argument("--preset", default=DEFAULTS["preset"])
     p.add_argument("--steps", type=int, default=DEFAULTS["steps"], help="optimiser steps per training stage")
+    p.add_argument("--low-level-steps", type=int, default=DEFAULTS["low_level_steps"],
+                   help="optimiser steps of the low-level stage (at least --steps)")
     p.add_argument("--obs-res", type=int, default=DEFAULTS["obs_res"])
     p.add_argument("--workers", type=int, default=DEFAULTS["workers"])
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
-    for name in ("train_episodes", "heldout_episodes", "eval_episodes", "steps", "obs_res", "workers"):
+    for name in ("train_episodes", "heldout_episodes", "eval_episodes", "steps", "low_level_steps", "obs_res",
+                 "workers"):
         if getattr(args, name) <= 0:
             p.error(f"--{name.replace('_', '-')} must be > 0")
     return args
@@ -90,9 +96,12 @@ def main(argv=None) -> dict:
                         "--seed", str(DEFAULT_EVAL_SEED + 500_000 + i * 100_000), "--out", str(heldout)])
     timings["demonstrations"] = time.perf_counter() - t
 
-    t = _step(f"2/4 training: {args.preset}, {args.steps} steps per stage into {run}")
-    train.main(["--data", str(demos), "--out", str(run), "--preset", args.preset, "--stage", "all",
-                "--steps", str(args.steps), "--resume", *quiet])
+    low_level_steps = max(args.low_level_steps, args.steps)
+    t = _step(f"2/4 training: {args.preset}, the low-level head {low_level_steps} steps, the other stages "
+              f"{args.steps} each, into {run}")
+    common = ["--data", str(demos), "--out", str(run), "--preset", args.preset, "--resume", *quiet]
+    train.main([*common, "--stage", "low-level", "--steps", str(low_level_steps)])
+    train.main([*common, "--stage", "all", "--steps", str(args.steps)])  # the head: already trained, skipped
     timings["training"] = time.perf_counter() - t
 
     t = _step("3/4 subgoal quality on the held-out L1 episodes")

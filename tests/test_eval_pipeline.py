@@ -18,12 +18,14 @@ def _one_thread(one_torch_thread):
 
 def test_pipeline_end_to_end_then_resumes(tmp_path, capsys):
     argv = ["--out", str(tmp_path), "--sizes", "1", "--train-episodes", "2", "--heldout-episodes", "1",
-            "--eval-episodes", "1", "--steps", "2", "--workers", "1", "--no-progress"]
+            "--eval-episodes", "1", "--steps", "2", "--low-level-steps", "3", "--workers", "1", "--no-progress"]
     summary = pipeline.main(argv)
     out = capsys.readouterr().out
     assert "=== done in" in out and str(tmp_path / "horizon_sweep") in out
     assert (tmp_path / "run" / "policy" / "model.safetensors").is_file()
     assert json.loads((tmp_path / "run" / "data.json").read_text())["episodes"] == 2
+    trained = json.loads((tmp_path / "run" / "policy" / "trained_steps.json").read_text())
+    assert trained["low-level"] == 3 and trained["planner"] == 2
     rows = list(csv.DictReader(open(tmp_path / "horizon_sweep" / "horizon_sweep.csv")))
     assert {r["policy"] for r in rows} == {"cotd:run", "oracle-subgoal+run", "oracle-subgoal+oracle", "random"}
     ceiling = next(r for r in rows if r["policy"] == "oracle-subgoal+oracle")
@@ -44,3 +46,5 @@ def test_pipeline_bad_input(tmp_path):
         pipeline.main(["--out", str(tmp_path), "--sizes", "1", "99"])
     with pytest.raises(SystemExit):
         pipeline.main(["--out", str(tmp_path), "--steps", "0"])
+    with pytest.raises(SystemExit):
+        pipeline.main(["--out", str(tmp_path), "--low-level-steps", "0"])
