@@ -604,7 +604,9 @@ class LowLevelConfig(ConfigBase):
       turned by a random bin, so that every turn is trained; `turn_centre` "pixel" centres the
       crops at the pick and place pixels, "changed-centroid" at the centroid of the changed
       pixels within the crop around them: the object's own centre at both ends, whatever
-      fraction of a pixel the maps' argmax is off); `dp` samples the features at its noisy
+      fraction of a pixel the maps' argmax is off); `turn_mask_grow_px` grows the changed mask
+      the crops show by that many rendered pixels (an object turned in place changes only its
+      rim); `dp` samples the features at its noisy
       action and trains the maps beside its diffusion loss with weight `map_loss_weight` (with
       `turn` "rotated-crops" its yaw1 is the sampled yaw0 plus the turn matched at the sampled
       pick and place); `flip_augment` trains both on
@@ -645,6 +647,7 @@ class LowLevelConfig(ConfigBase):
     turn_crop_m: float = 0.045
     turn_augment: float = 0.5
     turn_centre: str = "pixel"  # as checkpoints saved before it existed; cpu-small centres on the change
+    turn_mask_grow_px: int = 0
     yaw_loss_weight: float = 0.5
     map_loss_weight: float = 1.0
     flip_augment: bool = True
@@ -686,6 +689,8 @@ class LowLevelConfig(ConfigBase):
         if not 0.0 <= self.turn_augment <= 1.0:
             self._fail("turn_augment", f"must be a share in [0, 1], got {self.turn_augment!r}")
         self._one_of("turn_centre", TURN_CENTRES)
+        if self.turn_mask_grow_px < 0:
+            self._fail("turn_mask_grow_px", f"must be >= 0 pixels, got {self.turn_mask_grow_px!r}")
         for name in ("object_colour_augment", "stack_augment", "turn_in_place_augment"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 self._fail(name, f"must be a share in [0, 1], got {getattr(self, name)!r}")

@@ -12,7 +12,8 @@ so the network only has to learn features that tell an object's orientation apar
 matches is geometry. Trained on turns near 0, every other angle is a negative, and the query
 encoder sees the object at every turn; `MapTurn` also turns the subgoal's crop of a share of the
 samples by a random angle (`LowLevelConfig.turn_augment`), so that the key encoder does too and
-every turn is a target. Both crops show only the pixels that changed
+every turn is a target. (`LowLevelConfig.turn_mask_grow_px` grows the changed mask by a few
+pixels: an object turned in place changes only its rim, which alone shows no shape.) Both crops show only the pixels that changed
 between x and g (`cotd_maniskill.residual.rgb_changed`, the project's one rule), with the changed
 mask as a fourth channel: what moved is the object, seen in its own colours at both ends, while
 what stayed (a container's walls around it, which turn with the crop but not in the scene, and
@@ -105,9 +106,10 @@ class RotatedCropTurn(nn.Module):
     """Turn logits (B, K) over the angles `angles` (K,) by matching the observation's crop at the
     pick, turned by each angle, with the subgoal's crop at the place (see the module docstring)."""
 
-    def __init__(self, angles: torch.Tensor, side: int, width: int = 32, centre_on_change: bool = False):
+    def __init__(self, angles: torch.Tensor, side: int, width: int = 32, centre_on_change: bool = False,
+                 mask_grow: int = 0):
         super().__init__()
-        self.side, self.centre_on_change = side, centre_on_change
+        self.side, self.centre_on_change, self.mask_grow = side, centre_on_change, mask_grow
         self.register_buffer("angles", angles.float(), persistent=False)
         self.register_buffer("mask", disc_mask(side), persistent=False)
         self.query = _encoder(4, width)
@@ -123,6 +125,7 @@ class RotatedCropTurn(nn.Module):
         changed = rgb_changed(obs, goal, levels_per_unit=127.5)[:, None].to(obs.dtype)
         if self.centre_on_change:
             pick_rc, place_rc = (changed_centroid(changed[:, 0], rc, s // 2) for rc in (pick_rc, place_rc))
+        changed = grown(changed, self.mask_grow)
         q = rotated_crops(torch.cat([obs * changed, changed], dim=1), pick_rc, self.angles, s)  # what left the pick
         q = q.reshape(b * k, 4, s, s)
         goal_turn = torch.zeros(b, device=obs.device) if goal_turn is None else goal_turn
@@ -130,6 +133,13 @@ class RotatedCropTurn(nn.Module):
         fq = self.query(q * self.mask).reshape(b, k, -1, s, s) * self.mask
         fk = self.key(key * self.mask) * self.mask
         return self.scale * (fq * fk[:, None]).sum(dim=(2, 3, 4))
+
+
+def grown(mask: torch.Tensor, pixels: int) -> torch.Tensor:
+    """A (B, 1, H, W) 0/1 mask grown by `pixels` in every direction (a square neighbourhood): an
+    object turned in place changes only its rim, which alone shows no shape; grown, the mask
+    shows its core too."""
+    return mask if pixels <= 0 else F.max_pool2d(mask, 2 * pixels + 1, stride=1, padding=pixels)
 
 
 def changed_centroid(changed: torch.Tensor, rc: torch.Tensor, radius: float) -> torch.Tensor:
@@ -174,7 +184,7 @@ class MapTurn(RotatedCropTurn):
         self.bins = YawBins(cfg.yaw_bins, 2 * math.pi)
         super().__init__(self.bins.angle(torch.arange(cfg.yaw_bins)),
                          crop_pixels(cfg.turn_crop_m, maps.image_grid.metres_per_pixel()),
-                         centre_on_change=cfg.turn_centre == "changed-centroid")
+                         centre_on_change=cfg.turn_centre == "changed-centroid", mask_grow=cfg.turn_mask_grow_px)
         self.augment = cfg.turn_augment
         self.image_pixels = maps.image_pixels
 

@@ -194,3 +194,22 @@ def test_crops_centred_on_the_change_read_the_same_turn_a_pixel_off():
     assert torch.allclose(*logits["changed-centroid"], atol=1e-4)
     with pytest.raises(ValueError, match=r"turn_centre must be one of \('pixel', 'changed-centroid'\)"):
         LowLevelConfig.from_preset("cpu-small", turn_centre="middle")
+
+
+def test_a_grown_changed_mask_shows_an_object_turned_in_place_whole():
+    """A T turned in place by 15 degrees at 64 px keeps part of its core unchanged: the changed
+    mask misses it; grown by a pixel (`turn_mask_grow_px=1`) it covers the whole object."""
+    from agents.rotated_crops import grown
+    from cotd_maniskill.residual import rgb_changed
+
+    pose = (-0.1, 0.05, 0.3)
+    obs = draw(64, [pose], arm=0.06)[None]
+    goal = draw(64, [(pose[0], pose[1], pose[2] + math.radians(15))], arm=0.06)[None]
+    obj = (obs[:, 0] > -0.1) | (goal[:, 0] > -0.1)  # any coverage of the T, before or after
+    changed = rgb_changed(obs, goal, levels_per_unit=127.5)[:, None].float()
+    share = lambda mask: float((mask[:, 0].bool() & obj).sum() / obj.sum())
+    assert share(grown(changed, 0)) < 0.9
+    assert share(grown(changed, 1)) == 1.0
+    assert torch.equal(grown(changed, 0), changed)
+    with pytest.raises(ValueError, match="turn_mask_grow_px"):
+        LowLevelConfig.from_preset("cpu-small", turn_mask_grow_px=-1)
