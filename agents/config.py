@@ -631,7 +631,9 @@ class LowLevelConfig(ConfigBase):
 
     `mlp_layers` / `mlp_hidden`: the vector `gcbc` MLP (its Linear layers) and the yaw MLPs of the
     map `gcbc` (hidden width); `dp_*`: the diffusion policy (diffusion_policy's 100 DDPM steps for
-    training, 10 DDIM steps for sampling; `dp_prediction_type` what the denoiser predicts)."""
+    training, 10 DDIM steps for sampling; `dp_prediction_type` what the denoiser predicts;
+    `dp_condition_noise_px`: the map `dp` is conditioned in training on the maps' own argmax
+    (None) or on the demonstrated pixels moved by Gaussian noise of this many pixels)."""
 
     part: ClassVar[str] = "low_level"
     head: str = "gcbc"
@@ -678,6 +680,7 @@ class LowLevelConfig(ConfigBase):
     dp_inference_steps: int = 10
     dp_beta_schedule: str = "squaredcos_cap_v2"
     dp_prediction_type: str = "epsilon"
+    dp_condition_noise_px: float | None = None
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(warmup_steps=500, total_steps=500_000,
                                                                      batch_size=64))
 
@@ -736,6 +739,8 @@ class LowLevelConfig(ConfigBase):
                                              f"{self.dp_train_timesteps}")
         self._one_of("dp_beta_schedule", BETA_SCHEDULES)
         self._one_of("dp_prediction_type", DP_PREDICTION_TYPES)
+        if self.dp_condition_noise_px is not None and self.dp_condition_noise_px < 0:
+            self._fail("dp_condition_noise_px", f"must be None or >= 0 pixels, got {self.dp_condition_noise_px!r}")
         if self.encoder == "top-view-maps" and (self.action_dim, self.angle_dims) != (6, (2, 5)):
             self._fail("encoder", "top-view-maps reads primitives (x0, y0, yaw0, x1, y1, yaw1): action_dim 6, "
                                   f"angle_dims (2, 5); got {self.action_dim}, {self.angle_dims}")

@@ -495,3 +495,28 @@ def test_heads_act_away_from_a_failed_pick(head):
     first = policy.act(prev, cur, ee, generator=torch.Generator().manual_seed(0))
     retry = policy.act(prev, cur, ee, generator=torch.Generator().manual_seed(0), failed_picks=first[:, None, :2])
     assert ((retry[:, :2] - first[:, :2]).norm(dim=1) > 0.5 * policy.cfg.failed_pick_radius_m).all()
+
+
+def test_dp_can_train_on_the_demonstrated_pixels_as_its_condition():
+    """`dp_condition_noise_px`: the training condition is the demonstrated pick and place (plus
+    noise of that many pixels) instead of the maps' own argmax."""
+    torch.manual_seed(0)
+    prev, cur, action = moved_squares(4)
+    ee = torch.zeros(4, dtype=torch.long)
+    seen = {}
+    for sigma in (None, 0.0):
+        policy = LowLevelPolicy(config("dp", dp_condition_noise_px=sigma, flip_augment=False, reverse_augment=False,
+                                       colour_augment=False))
+        policy.normalizer.fit(action)
+        head = policy.head
+        condition = head._condition
+        head._condition = lambda pick_rc, place_rc, *a: seen.setdefault(sigma, (pick_rc, place_rc)) and condition(
+            pick_rc, place_rc, *a)
+        loss, _ = policy(prev, cur, ee, action, generator=torch.Generator().manual_seed(0))
+        assert torch.isfinite(loss)
+    grid = policy.head.maps.grid
+    demonstrated = grid.to_pixel(action[:, 0:2]), grid.to_pixel(action[:, 3:5])
+    assert all(torch.allclose(got, want) for got, want in zip(seen[0.0], demonstrated))
+    assert not torch.allclose(seen[None][0], demonstrated[0])  # the untrained maps' argmax is elsewhere
+    with pytest.raises(ValueError, match="dp_condition_noise_px"):
+        LowLevelConfig.from_preset("cpu-small", dp_condition_noise_px=-1.0)

@@ -152,10 +152,17 @@ class MapDP(nn.Module):
             turn_loss, turn_deg = self.turn.loss(out, pick_rc, place_rc, turn, generator)
             turn_info = {"turn_loss": turn_loss.item(), "turn_deg": turn_deg}
         # the condition of acting: the maps' own picks and places (the place map was given the
-        # demonstrated pick, as when acting it is given its own)
-        out.pick_rc = refined_argmax(out.pick_logits)
-        condition = self._condition(out.pick_rc, refined_argmax(out.place_logits), out.features, end_effector,
-                                    normalizer)
+        # demonstrated pick, as when acting it is given its own); or the demonstrated pixels plus
+        # noise, a condition as reliable from the first step as the trained maps' are when acting
+        sigma = self.cfg.dp_condition_noise_px
+        if sigma is None:
+            out.pick_rc, place_at = refined_argmax(out.pick_logits), refined_argmax(out.place_logits)
+        else:
+            def noisy(rc):
+                device = generator.device if generator is not None else rc.device
+                return rc + sigma * torch.randn(rc.shape, generator=generator, device=device).to(rc.device)
+            out.pick_rc, place_at = noisy(pick_rc), noisy(place_rc)
+        condition = self._condition(out.pick_rc, place_at, out.features, end_effector, normalizer)
         diffusion_loss = self.diffusion.loss(self._denoiser(out.features, condition, normalizer),
                                              normalizer.normalize(action), generator)
         loss = diffusion_loss + self.cfg.map_loss_weight * map_loss + self.cfg.yaw_loss_weight * turn_loss
