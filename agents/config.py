@@ -680,7 +680,7 @@ class LowLevelConfig(ConfigBase):
     dp_inference_steps: int = 10
     dp_beta_schedule: str = "squaredcos_cap_v2"
     dp_prediction_type: str = "epsilon"
-    dp_condition_noise_px: float | None = None
+    dp_condition_noise_px: float | None = None  # as checkpoints saved before it existed; cpu-small: 0.5
     optim: OptimConfig = field(default_factory=lambda: OptimConfig(warmup_steps=500, total_steps=500_000,
                                                                      batch_size=64))
 
@@ -924,7 +924,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
             encoder="top-view-maps", map_channels=(16, 32, 64), turn="rotated-crops", turn_centre="changed-centroid",
             object_colour_augment=0.5, reverse_check=True, failed_pick_radius_m=0.02,
             patch_size=8, dim=128, encoder_layers=2, heads=4, fusion_blocks=2,
-            mlp_hidden=256, dp_hidden=256, dp_layers=4, dp_prediction_type="sample",
+            mlp_hidden=256, dp_hidden=256, dp_layers=4, dp_prediction_type="sample", dp_condition_noise_px=0.5,
             optim=dict(lr=1e-3, warmup_steps=50, total_steps=600, batch_size=16),
         ),
         "inference": {"sampler": "dpm++", "sampling_steps": 5, "done_from": "grounding", "count_reached_only": True},

@@ -520,3 +520,7 @@ def test_dp_can_train_on_the_demonstrated_pixels_as_its_condition():
     assert not torch.allclose(seen[None][0], demonstrated[0])  # the untrained maps' argmax is elsewhere
     with pytest.raises(ValueError, match="dp_condition_noise_px"):
         LowLevelConfig.from_preset("cpu-small", dp_condition_noise_px=-1.0)
+    assert LowLevelConfig.from_preset("cpu-small").dp_condition_noise_px == 0.5
+    saved = LowLevelConfig.from_preset("cpu-small").to_dict()
+    saved.pop("dp_condition_noise_px")  # a checkpoint saved before the field existed
+    assert LowLevelConfig.from_dict(saved).dp_condition_noise_px is None
