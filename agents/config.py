@@ -605,8 +605,8 @@ class LowLevelConfig(ConfigBase):
       crops at the pick and place pixels, "changed-centroid" at the centroid of the changed
       pixels within the crop around them: the object's own centre at both ends, whatever
       fraction of a pixel the maps' argmax is off); `turn_mask_grow_px` grows the changed mask
-      the crops show by that many rendered pixels (an object turned in place changes only its
-      rim); `dp` samples the features at its noisy
+      the crops show by that many rendered pixels (an object turned in place keeps part of its
+      core unchanged, which the mask would blank); `dp` samples the features at its noisy
       action and trains the maps beside its diffusion loss with weight `map_loss_weight` (with
       `turn` "rotated-crops" its yaw1 is the sampled yaw0 plus the turn matched at the sampled
       pick and place); `flip_augment` trains both on

@@ -12,13 +12,14 @@ so the network only has to learn features that tell an object's orientation apar
 matches is geometry. Trained on turns near 0, every other angle is a negative, and the query
 encoder sees the object at every turn; `MapTurn` also turns the subgoal's crop of a share of the
 samples by a random angle (`LowLevelConfig.turn_augment`), so that the key encoder does too and
-every turn is a target. (`LowLevelConfig.turn_mask_grow_px` grows the changed mask by a few
-pixels: an object turned in place changes only its rim, which alone shows no shape.) Both crops show only the pixels that changed
+every turn is a target. Both crops show only the pixels that changed
 between x and g (`cotd_maniskill.residual.rgb_changed`, the project's one rule), with the changed
 mask as a fourth channel: what moved is the object, seen in its own colours at both ends, while
 what stayed (a container's walls around it, which turn with the crop but not in the scene, and
 the floors it left and reached, of different colours) is blanked; it would otherwise teach a
-shortcut (walls aligned = no turn) that fails on every novel turn. A symmetric object matches at
+shortcut (walls aligned = no turn) that fails on every novel turn. (An object turned in place
+keeps part of its core unchanged, which the mask blanks too; `LowLevelConfig.turn_mask_grow_px`
+grows the mask by a few pixels to show it.) A symmetric object matches at
 each of its symmetries, which all solve the task. Crops are taken in table metres through the top
 camera's map (`cotd_maniskill.top_view`: a pixel step is minus a table step along both axes, a
 point reflection, which commutes with rotations), and a disc mask drops the corners a turn brings
@@ -137,8 +138,7 @@ class RotatedCropTurn(nn.Module):
 
 def grown(mask: torch.Tensor, pixels: int) -> torch.Tensor:
     """A (B, 1, H, W) 0/1 mask grown by `pixels` in every direction (a square neighbourhood): an
-    object turned in place changes only its rim, which alone shows no shape; grown, the mask
-    shows its core too."""
+    object turned in place keeps part of its core unchanged; grown, the mask shows it too."""
     return mask if pixels <= 0 else F.max_pool2d(mask, 2 * pixels + 1, stride=1, padding=pixels)
 
 
