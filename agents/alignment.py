@@ -272,7 +272,17 @@ class AlignmentModel(nn.Module):
         subgoals = torch.cat([t["step"] - 1, t["step"]])
         hint = source & valid[:, None, None] if teacher_forced else None
         out = g(t["x0"], torch.cat([t["x_prev"], t["x_cur"]]), subgoals, slots, source_hint=hint)
-        return g.loss(out, source, destination, valid, torch.cat([torch.zeros_like(t["is_last"]), t["is_last"]]))
+        choices = None
+        if g.cfg.source_any_unplaced:
+            if "seg_last" not in batch:
+                raise KeyError("grounding.source_any_unplaced needs the batch's 'seg_last' (the last keyframe's "
+                               "segmentation, in every KeyframeDataset sample read with segmentations)")
+            last = batch["seg_last"].to(t["x0"].device)[:, v]
+            # every object not yet where the episode leaves it: its pixels now
+            choices, _, _ = grounding_targets(torch.cat([t["seg_prev"][:, v], t["seg_cur"][:, v]]),
+                                              torch.cat([last, last]), objects, g.cfg.min_changed_pixels)
+        return g.loss(out, source, destination, valid, torch.cat([torch.zeros_like(t["is_last"]), t["is_last"]]),
+                      source_choices=choices)
 
     def save_pretrained(self, path: str | os.PathLike) -> Path:
         path = Path(path)

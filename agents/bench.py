@@ -186,7 +186,10 @@ def print_grounding_table(run: Path, results: dict[str, dict[str, float]]) -> No
         print(f"{task:32s} {r['samples']:7d} {100 * r.get('source_hit', float('nan')):6.0f}% "
               f"{100 * r.get('destination_hit', float('nan')):6.0f}% {100 * r.get('source_chance', float('nan')):6.1f}% "
               f"{100 * r['done_acc']:7.0f}%")
-    print("source / dest: share of samples whose most likely pixel is on the moved object before / after; "
+        if "source_demo_hit" in r:
+            print(f"{'':32s} {'':7s} {100 * r['source_demo_hit']:6.0f}% (source: the demonstrated object)")
+    print("source / dest: share of samples whose most likely pixel is on the moved object before / after "
+          "(source, with grounding.source_any_unplaced: on any object not yet where the episode leaves it); "
           "chance: a random pixel's; done acc: the done signal's accuracy.")
 
 

@@ -431,8 +431,15 @@ class GroundingConfig(ConfigBase):
     buckets of the prompt's bag of words. `destination_from_source`: the destination map also
     reads where the source object's own features appear in the prompt's scene images and in x_0
     (the source's mean feature under its map, cosine-matched; Transporter's place conditioned on
-    the pick), teacher-forced with the demonstrated source in training. Measured:
-    docs/results.md#grounding-maps and #rearrange-the-destination-conditioned-on-the-source."""
+    the pick), teacher-forced with the demonstrated source in training. `source_any_unplaced`:
+    the source map is scored against every object not yet where the episode leaves it (its
+    last keyframe), not only the one the demonstration moved next (the likelihood of the set:
+    in a rearrangement any such object is a valid next move, and the oracle's order is one of
+    them); the planner's training maps are then read for the demonstrated source (the source
+    map restricted to its pixels, the destination conditioned on it), so the subgoal it learns
+    to draw agrees with its maps. Off for tasks whose order is part of the goal. Measured:
+    docs/results.md#grounding-maps, #rearrange-the-destination-conditioned-on-the-source and
+    #rearrange-any-unplaced-object-as-the-next-source."""
 
     part: ClassVar[str] = "grounding"
     enabled: bool = False
@@ -448,6 +455,7 @@ class GroundingConfig(ConfigBase):
     done_loss_weight: float = 1.0
     min_changed_pixels: int = 2
     destination_from_source: bool = False
+    source_any_unplaced: bool = False
 
     def validate(self):
         self._positive("image_size", "context_dim", "max_assets", "max_steps", "text_buckets", "min_changed_pixels")

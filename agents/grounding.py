@@ -275,26 +275,38 @@ class GroundingNet(nn.Module):
         return out
 
     def loss(self, out: dict, source: torch.Tensor, destination: torch.Tensor, valid: torch.Tensor,
-             done: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+             done: torch.Tensor, source_choices: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
         """Cross-entropy of each map's softmax over the pixels against the uniform distribution
-        over the target pixels (samples with a `valid` target only), BCE on done. The info's
-        `*_hit` is the share of valid samples whose most likely pixel is a target pixel,
-        `*_chance` that of a pixel drawn at random (the targets' mean area share), `*_excess`
-        the loss above its floor (0: the map is the target)."""
+        over the target pixels (samples with a `valid` target only), BCE on done. With
+        `source_choices` (B, H, W) bool (`source_any_unplaced`: the pixels of every valid next
+        source) the source term is instead -log of the map's mass on those pixels, so the map may
+        settle on any one of them. The info's `*_hit` is the share of valid samples whose most
+        likely pixel is a target pixel (with choices, `source_demo_hit` that of the demonstrated
+        source), `*_chance` that of a pixel drawn at random (the targets' mean area share),
+        `*_excess` the loss above its floor (0: the map is the target)."""
         cfg = self.cfg
         info: dict[str, float] = {}
         map_loss = out["source"].new_zeros(())
         for name, target in (("source", source), ("destination", destination)):
             logits = out[name].flatten(1)[valid]
             t = target.flatten(1)[valid].to(logits.dtype)
-            if logits.shape[0]:
-                ce = -(t / t.sum(1, keepdim=True) * logits.log_softmax(1)).sum(1).mean()
-                map_loss = map_loss + ce
-                hit = t.gather(1, logits.argmax(1, keepdim=True)).mean().item()
-                info[f"{name}_loss"], info[f"{name}_hit"] = ce.item(), hit
-                # the loss above its floor, the entropy log(n) of the uniform target over n pixels
-                info[f"{name}_excess"] = ce.item() - t.sum(1).log().mean().item()
-                info[f"{name}_chance"] = t.mean().item()
+            if not logits.shape[0]:
+                continue
+            log_p = logits.log_softmax(1)
+            if name == "source" and source_choices is not None:
+                demo_hit = t.gather(1, logits.argmax(1, keepdim=True)).mean().item()
+                t = (source_choices.flatten(1)[valid].to(logits.dtype) + t).clamp_max(1.0)
+                ce = -log_p.masked_fill(t == 0, float("-inf")).logsumexp(1).mean()
+                floor = 0.0  # all the mass on the choices
+                info["source_demo_hit"] = demo_hit
+            else:
+                ce = -(t / t.sum(1, keepdim=True) * log_p).sum(1).mean()
+                floor = t.sum(1).log().mean().item()  # the entropy log(n) of the uniform target over n pixels
+            map_loss = map_loss + ce
+            hit = t.gather(1, logits.argmax(1, keepdim=True)).mean().item()
+            info[f"{name}_loss"], info[f"{name}_hit"] = ce.item(), hit
+            info[f"{name}_excess"] = ce.item() - floor
+            info[f"{name}_chance"] = t.mean().item()
         done_loss = F.binary_cross_entropy_with_logits(out["done"], done.float())
         info["done_loss"] = done_loss.item()
         info["done_acc"] = ((out["done"] > 0) == done.bool()).float().mean().item()

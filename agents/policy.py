@@ -56,7 +56,7 @@ from agents import samplers
 from agents.alignment import AlignmentModel
 from agents.config import PART_CONFIGS, CoTDiffusionConfig
 from agents.ema import make_ema
-from agents.grounding import planner_maps, prompt_slots
+from agents.grounding import grounding_targets, planner_maps, prompt_slots
 from agents.low_level import FailedPicks, LowLevelPolicy, top_view_changed
 from agents.planner import VisualPlanner, forward_backward_batch, planner_condition
 from agents.sampling import sample
@@ -157,7 +157,8 @@ class CoTDiffusionPolicy(nn.Module):
                                                  batch["end_effector"], batch["prompt"], _object_ids(batch))
             spatial = None
             if self.cfg.planner.grounding_maps:
-                spatial, _ = self.grounding_maps(batch["x0"], batch["x_prev"], batch["step"] - 1, batch["prompt"])
+                spatial, _ = self.grounding_maps(batch["x0"], batch["x_prev"], batch["step"] - 1, batch["prompt"],
+                                                 source_hint=self.demonstrated_source(batch))
             kwargs = forward_backward_batch(batch["x_prev"], batch["x_cur"], tokens, mask, spatial)
             return self.planner(**kwargs, generator=generator)
         return self.low_level(batch["x_prev"], batch["x_cur"], batch["end_effector"], batch["action"],
@@ -177,10 +178,26 @@ class CoTDiffusionPolicy(nn.Module):
             self.alignment.train(was_training)
         return planner_condition(prompt_tokens, prompt_mask, z)
 
+    def demonstrated_source(self, batch: Mapping[str, Any]) -> torch.Tensor | None:
+        """With `grounding.source_any_unplaced`, the pixels (B, H, W) of the object the
+        demonstration moves from x_{i-1} to x_i, for the planner's training maps; else None (the
+        maps are the module's own, as at test time)."""
+        grounding = self.alignment.grounding
+        if grounding is None or not grounding.cfg.source_any_unplaced:
+            return None
+        v = grounding.cfg.top_view_index
+        source, _, valid = grounding_targets(batch["seg_prev"][:, v], batch["seg_cur"][:, v], list(batch["objects"]),
+                                             grounding.cfg.min_changed_pixels)
+        return source & valid[:, None, None]
+
     @torch.no_grad()
-    def grounding_maps(self, x0, x, subgoals, prompts) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def grounding_maps(self, x0, x, subgoals, prompts, source_hint: torch.Tensor | None = None
+                       ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The frozen grounding module (eval mode, no gradients) on (x_0, x, the number of subgoals
-        drawn before x's, the prompts): the planner's maps (B, 2, H, W) and the module's outputs."""
+        drawn before x's, the prompts): the planner's maps (B, 2, H, W) and the module's outputs.
+        `source_hint` (B, H, W) bool, a chosen source's pixels (samples without any keep the
+        module's own): the source map is restricted to them and the destination conditioned on
+        them (`destination_from_source`)."""
         grounding = self.alignment.grounding
         if grounding is None:
             raise RuntimeError("this policy has no grounding module (grounding.enabled=false)")
@@ -188,7 +205,11 @@ class CoTDiffusionPolicy(nn.Module):
         grounding.eval()
         try:
             slots = prompt_slots(list(prompts), grounding.cfg, self.device)
-            out = grounding(x0.to(self.device), x.to(self.device), torch.as_tensor(subgoals), slots)
+            hint = None if source_hint is None else source_hint.to(self.device)
+            out = grounding(x0.to(self.device), x.to(self.device), torch.as_tensor(subgoals), slots, source_hint=hint)
+            if hint is not None:
+                given = hint.flatten(1).any(1)[:, None, None]
+                out["source"] = torch.where(given & ~hint, torch.finfo(out["source"].dtype).min, out["source"])
         finally:
             grounding.train(was_training)
         return planner_maps(out), out

@@ -10,6 +10,8 @@ that led from x_{i-1} to x_i. Keys (V views, in `views` order; H = W = the files
 
     x0, x_prev, x_cur, x_next       uint8   (V, 3, H, W)
     seg0, seg_prev, seg_cur, seg_next  int64  (V, H, W)   segmentation ids (see `objects`)
+    seg_last                        int64   (V, H, W)    the last keyframe's (x_K: where every object
+                                                         ends; with the segmentations)
     residual_mask                   bool    (V, H, W)    where x_i differs from x_{i-1}
     is_last                         bool    ()           i == K (x_next is x_i)
     action                          float32 (6,)         pose0 x, y, yaw, pose1 x, y, yaw
@@ -480,11 +482,12 @@ class KeyframeDataset(Dataset):
             all_frames = dict(zip(IMAGE_KEYS, (0, step - 1, step, min(step + 1, k))))
             frames = [all_frames[key] for key in self.frames]
             wanted = sorted(set(frames) | (set(range(step)) if self.history else set()))
+            seg_wanted = sorted(set(wanted) | {k})
             rgb, seg = [], []
             for v in self.views:
                 rgb.append(read_array(info.path, g[f"keyframes/{v}/rgb"], wanted))
                 if self.segmentation:
-                    seg.append(read_array(info.path, g[f"keyframes/{v}/segmentation"], wanted))
+                    seg.append(read_array(info.path, g[f"keyframes/{v}/segmentation"], seg_wanted))
         except DemoFileError:
             raise
         except (KeyError, OSError, RuntimeError, ValueError, TypeError) as err:
@@ -492,15 +495,18 @@ class KeyframeDataset(Dataset):
         rgb = _chw(np.stack(rgb, axis=1))  # (F, V, 3, H, W)
         seg = _seg(np.stack(seg, axis=1)) if self.segmentation else None  # (F, V, H, W)
         at = {f: wanted.index(f) for f in wanted}
+        at_seg = {f: seg_wanted.index(f) for f in seg_wanted}
         sample = {}
         for key, f in zip(self.frames, frames):
             sample[key] = rgb[at[f]]
             if seg is not None:
-                sample[SEG_KEYS[IMAGE_KEYS.index(key)]] = seg[at[f]]
+                sample[SEG_KEYS[IMAGE_KEYS.index(key)]] = seg[at_seg[f]]
+        if seg is not None:
+            sample["seg_last"] = seg[at_seg[k]]
         if self.history:  # keyframes 0..i-1 and the primitives 1..i-1 between them
             sample["history_rgb"] = rgb[[at[f] for f in range(step)]]
             if seg is not None:
-                sample["history_seg"] = seg[[at[f] for f in range(step)]]
+                sample["history_seg"] = seg[[at_seg[f] for f in range(step)]]
             past = [ep["by_step"].get(s) for s in range(1, step)]
             if None in past:
                 raise DemoFileError(info.path, f"no executed primitive leads to keyframe {past.index(None) + 1}", traj)

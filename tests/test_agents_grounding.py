@@ -89,6 +89,65 @@ def test_grounding_losses_fall_and_its_maps_beat_chance_on_the_tiny_set(dataset)
     assert {"grounding_source_hit", "grounding_destination_chance", "grounding_done_acc"} <= set(align_info)
 
 
+def test_any_unplaced_source_scores_the_set_of_valid_next_sources():
+    """`source_any_unplaced`: a source map settled on another object not yet in place costs as
+    little as one on the demonstrated object (the set's likelihood), one on a placed object
+    costs much; `source_demo_hit` still tells the demonstrated object apart."""
+    cfg = CoTDiffusionConfig.from_preset("cpu-tiny").grounding.replace(image_size=16, source_any_unplaced=True)
+    net = GroundingNet(cfg)
+    demonstrated = torch.zeros(1, 8, 8, dtype=torch.bool)
+    demonstrated[0, 1:3, 1:3] = True
+    other_unplaced = torch.zeros_like(demonstrated)
+    other_unplaced[0, 5:7, 5:7] = True
+    choices = demonstrated | other_unplaced
+    valid, done = torch.ones(1, dtype=torch.bool), torch.zeros(1)
+
+    def scored(peak: tuple[int, int]) -> dict[str, float]:
+        logits = torch.zeros(1, 8, 8)
+        logits[0, peak[0], peak[1]] = 30.0
+        out = {"source": logits, "destination": logits.clone(), "done": torch.zeros(1)}
+        return net.loss(out, demonstrated, demonstrated, valid, done, source_choices=choices)[1]
+
+    on_demo, on_other, on_placed = scored((1, 1)), scored((5, 5)), scored((0, 7))
+    assert on_demo["source_loss"] < 1e-6 and on_other["source_loss"] < 1e-6 and on_placed["source_loss"] > 20
+    assert (on_demo["source_hit"], on_other["source_hit"], on_placed["source_hit"]) == (1.0, 1.0, 0.0)
+    assert (on_demo["source_demo_hit"], on_other["source_demo_hit"]) == (1.0, 0.0)
+    # the uniform cross-entropy of the default scores the other object as a miss
+    default = net.loss({"source": torch.zeros(1, 8, 8).index_put_((torch.tensor([0]), torch.tensor([5]),
+                                                                   torch.tensor([5])), torch.tensor(30.0)),
+                        "destination": torch.zeros(1, 8, 8), "done": torch.zeros(1)},
+                       demonstrated, demonstrated, valid, done)[1]
+    assert default["source_hit"] == 0.0 and default["source_loss"] > 20
+
+
+def test_any_unplaced_source_reads_the_last_keyframe_and_the_planner_reads_the_demonstrated_source(dataset):
+    """The alignment stage takes its choices from the episode's last keyframe (`seg_last`) and
+    needs it; the planner's training maps put the source map on the demonstrated object only."""
+    from agents.policy import CoTDiffusionPolicy
+
+    torch.manual_seed(0)
+    policy = CoTDiffusionPolicy(tiny(dataset, **{"grounding.source_any_unplaced": True,
+                                                 "grounding.destination_from_source": True}))
+    batch = collate([dataset[i] for i in range(len(dataset))])
+    t = {k: batch[k] for k in KEYS}
+    with torch.no_grad():
+        _, info = policy.alignment.grounding_loss(batch, t)
+    assert 0 <= info["source_demo_hit"] <= info["source_hit"] <= 1
+    # pick-in-order's objects are all where the episode leaves them except those still to visit
+    assert info["source_chance"] > 0
+    with pytest.raises(KeyError, match="seg_last"):
+        policy.alignment.grounding_loss({k: v for k, v in batch.items() if k != "seg_last"}, t)
+    hint = policy.demonstrated_source(batch)
+    assert hint.shape == batch["seg_prev"][:, 0].shape and hint.flatten(1).any(1).any()
+    spatial, _ = policy.grounding_maps(batch["x0"], batch["x_prev"], batch["step"] - 1, batch["prompt"],
+                                       source_hint=hint)
+    given = hint.flatten(1).any(1)
+    assert (spatial[:, 0][given][~hint[given]] == 0).all()
+    assert torch.allclose(spatial[:, 0][given].flatten(1).amax(1), torch.ones(int(given.sum())))
+    # the default keeps the module's own maps
+    assert CoTDiffusionPolicy(tiny(dataset)).demonstrated_source(batch) is None
+
+
 def test_a_destination_from_the_source_finds_the_source_object_in_the_scene_image():
     """`destination_from_source`: the source's own feature, matched against the prompt's scene
     image, peaks where that scene shows the same object (not on another one), and the destination
@@ -170,12 +229,15 @@ def test_the_grounding_benchmark_prints_held_out_hit_rates(dataset, tmp_path, ca
     from agents import bench
     from agents.policy import CoTDiffusionPolicy
 
-    policy = CoTDiffusionPolicy(tiny(dataset, **{"grounding.destination_from_source": True}))
+    policy = CoTDiffusionPolicy(tiny(dataset, **{"grounding.destination_from_source": True,
+                                                 "grounding.source_any_unplaced": True}))
     policy.save_pretrained(tmp_path / "policy")
     results = bench.main(["grounding", "--run", str(tmp_path / "policy"), "--data", str(dataset.files[0].path)])
     (summary,) = results.values()
     assert summary["samples"] == len(dataset) and 0 <= summary["source_hit"] <= 1 and 0 < summary["source_chance"] < 1
-    assert "PickInOrderThenRestore-v1" in capsys.readouterr().out
+    assert 0 <= summary["source_demo_hit"] <= summary["source_hit"]
+    printed = capsys.readouterr().out
+    assert "PickInOrderThenRestore-v1" in printed and "the demonstrated object" in printed
     # the benchmark reads the destination from the predicted source, training from the demonstrated one
     batch = collate([dataset[i] for i in range(4)])
     with torch.no_grad():
