@@ -190,6 +190,21 @@ class CoTDiffusionPolicy(nn.Module):
                                              grounding.cfg.min_changed_pixels)
         return source & valid[:, None, None]
 
+    def committed_source(self, source_logits: torch.Tensor, o: Mapping[str, Any]) -> torch.Tensor | None:
+        """With `grounding.source_any_unplaced`, the pixels (1, H, W) of the object under the
+        source map's most likely pixel (its segmentation id in the observation `o`; the map may
+        share its mass among several valid objects, the planner was trained on one): the closed
+        loop's stand-in for the demonstrated source of training. None without the option, or
+        where that pixel is on no object."""
+        grounding = self.alignment.grounding
+        if grounding is None or not grounding.cfg.source_any_unplaced:
+            return None
+        seg = o["seg"][:, grounding.cfg.top_view_index]
+        peak = int(seg.flatten()[source_logits.flatten().argmax()])
+        if o["object_ids"] is not None and peak not in o["object_ids"][0]:
+            return None
+        return seg == peak
+
     @torch.no_grad()
     def grounding_maps(self, x0, x, subgoals, prompts, source_hint: torch.Tensor | None = None
                        ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
@@ -314,6 +329,10 @@ class CoTDiffusionPolicy(nn.Module):
         if self.alignment.grounding is not None:
             spatial, grounded = self.grounding_maps(loop["rgb0"], o["rgb"], torch.tensor([loop["reached"]]),
                                                     [loop["prompt"]])
+            committed = self.committed_source(grounded["source"], o)
+            if committed is not None:  # the maps as the planner was trained on them: one object's
+                spatial, grounded = self.grounding_maps(loop["rgb0"], o["rgb"], torch.tensor([loop["reached"]]),
+                                                        [loop["prompt"]], source_hint=committed)
             if cfg.inference.done_from == "grounding":
                 done_logit = grounded["done"]
             spatial = spatial if cfg.planner.grounding_maps else None

@@ -146,6 +146,31 @@ def test_any_unplaced_source_reads_the_last_keyframe_and_the_planner_reads_the_d
     assert torch.allclose(spatial[:, 0][given].flatten(1).amax(1), torch.ones(int(given.sum())))
     # the default keeps the module's own maps
     assert CoTDiffusionPolicy(tiny(dataset)).demonstrated_source(batch) is None
+    # the closed loop commits to the object under the source map's peak, as the planner was trained
+    policy.low_level.normalizer.fit(dataset.actions())
+    sample = dataset[0]
+    obs = {"rgb": sample["x0"], "segmentation": sample["seg0"], "end_effector": int(sample["end_effector"]),
+           "objects": sample["objects"]}
+    seen = []
+    subgoal = policy.subgoal
+    policy.subgoal = lambda *a, spatial=None, **k: seen.append(spatial) or subgoal(*a, spatial=spatial, **k)
+    top = sample["seg0"][policy.cfg.grounding.top_view_index]
+    object_id = next(i for i in sample["objects"] if (top == i).sum() > 1)
+    peak_at = (top == object_id).nonzero()[0]
+    original = policy.alignment.grounding.forward
+
+    def peaked(*args, **kwargs):  # the source map's peak on one pixel of that object
+        out = original(*args, **kwargs)
+        out["source"] = out["source"].clone()
+        out["source"][:, peak_at[0], peak_at[1]] += 10.0
+        return out
+
+    policy.alignment.grounding.forward = peaked
+    policy.reset(sample["prompt"], obs)
+    assert policy.act(obs) is not None
+    (spatial,) = seen
+    on = spatial[0, 0] > 0
+    assert on[peak_at[0], peak_at[1]] and torch.equal(on, (top == object_id) & on) and on.sum() > 1
 
 
 def test_a_destination_from_the_source_finds_the_source_object_in_the_scene_image():
