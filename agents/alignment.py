@@ -30,7 +30,7 @@ from safetensors.torch import load_model, save_model
 from agents.config import (PART_CONFIGS, AlignmentConfig, ConfigBase, MaskDecoderConfig, ProgressHeadConfig,
                            check_embed_dims)
 from agents.encoder import MultimodalEncoder
-from agents.grounding import GroundingNet, grounding_targets, prompt_slots
+from agents.grounding import GroundingNet, grounding_targets, prompt_slots, unordered_next_moves
 from agents.layers import CrossAttentionBlock, SelfAttentionBlock, concat_packed, last_token, pack, mlp
 from cotd_maniskill.residual import RESIDUAL_THRESHOLD, residual_mask
 
@@ -171,6 +171,20 @@ class ProgressHead(nn.Module):
                 + F.mse_loss(progress, progress_target.float()))
 
 
+def chosen_step_hit(out: dict, seg: torch.Tensor, moves: list[dict], valid: torch.Tensor) -> float:
+    """Held out: the share of valid samples whose maps make a step the demonstration could have
+    made, whichever object they chose: the source map's peak on an object of
+    `unordered_next_moves` (`moves`, one dict per sample) and the destination map's peak where
+    that object lands."""
+    peaks = zip(out["source"].flatten(1).argmax(1).tolist(), out["destination"].flatten(1).argmax(1).tolist())
+    hits = []
+    for (src, dst), s, m, ok in zip(peaks, seg.flatten(1), moves, valid.tolist()):
+        if ok:
+            chosen = m.get(int(s[src]))
+            hits.append(chosen is not None and bool(chosen[1].flatten()[dst]))
+    return sum(hits) / len(hits)
+
+
 class AlignmentModel(nn.Module):
     """The first stage of Algorithm 1: the multimodal encoder, S, the mask decoder and the
     done / progress head. `cfgs` = {part: config} (e.g. `preset_configs("cpu-tiny")`; parts
@@ -272,17 +286,26 @@ class AlignmentModel(nn.Module):
         subgoals = torch.cat([t["step"] - 1, t["step"]])
         hint = source & valid[:, None, None] if teacher_forced else None
         out = g(t["x0"], torch.cat([t["x_prev"], t["x_cur"]]), subgoals, slots, source_hint=hint)
+        if g.cfg.source_any_unplaced and "episode_seg" not in batch:
+            raise KeyError("grounding.source_any_unplaced needs the batch's 'episode_seg' (the segmentations of all "
+                           "the episode's keyframes: KeyframeDataset.with_fields(episode=True))")
+        moves = None
+        if "episode_seg" in batch:  # both streams: from x_{i-1} on, and from x_i on
+            episodes = [e.to(t["x0"].device)[:, v] for e in batch["episode_seg"]]
+            steps = t["step"].tolist()
+            moves = [unordered_next_moves(e, i - 1 + later, table, g.cfg.min_changed_pixels)
+                     for later in (0, 1) for e, i, table in zip(episodes, steps, batch["objects"])]
         choices = None
-        if g.cfg.source_any_unplaced:
-            if "seg_last" not in batch:
-                raise KeyError("grounding.source_any_unplaced needs the batch's 'seg_last' (the last keyframe's "
-                               "segmentation, in every KeyframeDataset sample read with segmentations)")
-            last = batch["seg_last"].to(t["x0"].device)[:, v]
-            # every object not yet where the episode leaves it: its pixels now
-            choices, _, _ = grounding_targets(torch.cat([t["seg_prev"][:, v], t["seg_cur"][:, v]]),
-                                              torch.cat([last, last]), objects, g.cfg.min_changed_pixels)
-        return g.loss(out, source, destination, valid, torch.cat([torch.zeros_like(t["is_last"]), t["is_last"]]),
-                      source_choices=choices)
+        if moves is not None:
+            choices = torch.zeros_like(source)
+            for row, m in enumerate(moves):
+                for before, _ in m.values():
+                    choices[row] |= before
+        loss, info = g.loss(out, source, destination, valid, torch.cat([torch.zeros_like(t["is_last"]), t["is_last"]]),
+                            source_choices=choices if g.cfg.source_any_unplaced else None)
+        if moves is not None and not teacher_forced and valid.any():
+            info["step_hit"] = chosen_step_hit(out, torch.cat([t["seg_prev"][:, v], t["seg_cur"][:, v]]), moves, valid)
+        return loss, info
 
     def save_pretrained(self, path: str | os.PathLike) -> Path:
         path = Path(path)

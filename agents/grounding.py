@@ -126,15 +126,52 @@ def grounding_targets(seg_from: torch.Tensor, seg_to: torch.Tensor, objects: Seq
     source = torch.zeros(seg_from.shape, dtype=torch.bool, device=seg_from.device)
     destination = torch.zeros_like(source)
     for i, table in enumerate(objects):
-        for key in table:
-            before, after = seg_from[i] == int(key), seg_to[i] == int(key)
-            new, gone = int((after & ~before).sum()), int((before & ~after).sum())
-            share = max(new / max(int(after.sum()), 1), gone / max(int(before.sum()), 1))
-            if new + gone >= min_pixels and share >= MOVED_SHARE:
-                source[i] |= before
-                destination[i] |= after
+        for key in moved_objects(seg_from[i], seg_to[i], table, min_pixels):
+            source[i] |= seg_from[i] == key
+            destination[i] |= seg_to[i] == key
     valid = source.flatten(1).any(1) & destination.flatten(1).any(1)
     return source, destination, valid
+
+
+def moved_objects(seg_from: torch.Tensor, seg_to: torch.Tensor, objects: Mapping[int, Any],
+                  min_pixels: int) -> list[int]:
+    """The ids of `objects` that moved between two top-view segmentations (H, W), by the rule of
+    `grounding_targets`."""
+    moved = []
+    for key in objects:
+        before, after = seg_from == int(key), seg_to == int(key)
+        new, gone = int((after & ~before).sum()), int((before & ~after).sum())
+        share = max(new / max(int(after.sum()), 1), gone / max(int(before.sum()), 1))
+        if new + gone >= min_pixels and share >= MOVED_SHARE:
+            moved.append(int(key))
+    return moved
+
+
+def unordered_next_moves(episode: torch.Tensor, frame: int, objects: Mapping[int, Any], min_pixels: int
+                         ) -> dict[int, tuple[torch.Tensor, torch.Tensor]]:
+    """`grounding.source_any_unplaced`: the moves the demonstration could equally make next from
+    keyframe `frame`, from the top-view segmentations (K + 1, H, W) of all its keyframes x_0..x_K:
+    {object id: (its pixels in x_frame, its pixels after its move)} for every object it moves in
+    the rest of the current phase, less those whose landing another object occupies in x_frame
+    (a distractor on its goal must go first). Phases split the episode's moves greedily from
+    the start where an object would move a second time ("... then restore" moves each object
+    again; a final demand moves one a third time)."""
+    moves: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+    in_phase: set[int] = set()
+    now = episode[frame]
+    for j in range(1, episode.shape[0]):
+        moved = moved_objects(episode[j - 1], episode[j], objects, min_pixels)
+        if any(key in in_phase for key in moved):  # a new phase from step j
+            if moves:
+                break  # the phase that holds step frame + 1 ended at step j - 1
+            in_phase = set()
+        in_phase.update(moved)
+        if j > frame:
+            for key in moved:
+                moves[key] = (now == key, episode[j] == key)
+    others = torch.isin(now, torch.tensor([int(k) for k in objects], dtype=now.dtype, device=now.device))
+    return {key: (before, after) for key, (before, after) in moves.items()
+            if int((after & others & (now != key)).sum()) < min_pixels}
 
 
 def _image(x: torch.Tensor) -> torch.Tensor:
@@ -323,4 +360,5 @@ def planner_maps(out: dict) -> torch.Tensor:
     return torch.stack(maps, dim=1)
 
 
-__all__ = ["GroundingNet", "PromptSlots", "grounding_targets", "planner_maps", "prompt_slots"]
+__all__ = ["GroundingNet", "PromptSlots", "grounding_targets", "moved_objects", "planner_maps", "prompt_slots",
+           "unordered_next_moves"]

@@ -66,7 +66,7 @@ STAGES = ("align", "planner", "low-level")
 STAGE_PART = {"align": "alignment", "planner": "planner", "low-level": "low_level"}
 #: What each stage's `forward` reads of a `KeyframeDataset` sample (`dataset.with_fields(**...)`).
 STAGE_FIELDS = {
-    "align": {"frames": ("x0", "x_prev", "x_cur", "x_next"), "segmentation": True, "prompt": True},
+    "align": {"frames": ("x0", "x_prev", "x_cur", "x_next"), "segmentation": True, "prompt": True, "episode": True},
     "planner": {"frames": ("x0", "x_prev", "x_cur"), "segmentation": True, "prompt": True},
     "low-level": {"frames": ("x_prev", "x_cur"), "segmentation": True, "prompt": False},  # for object recolouring
 }

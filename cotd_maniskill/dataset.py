@@ -10,8 +10,6 @@ that led from x_{i-1} to x_i. Keys (V views, in `views` order; H = W = the files
 
     x0, x_prev, x_cur, x_next       uint8   (V, 3, H, W)
     seg0, seg_prev, seg_cur, seg_next  int64  (V, H, W)   segmentation ids (see `objects`)
-    seg_last                        int64   (V, H, W)    the last keyframe's (x_K: where every object
-                                                         ends; with the segmentations)
     residual_mask                   bool    (V, H, W)    where x_i differs from x_{i-1}
     is_last                         bool    ()           i == K (x_next is x_i)
     action                          float32 (6,)         pose0 x, y, yaw, pose1 x, y, yaw
@@ -31,6 +29,8 @@ that led from x_{i-1} to x_i. Keys (V views, in `views` order; H = W = the files
     history_rgb, history_seg, history_actions   (with `with_fields(history=True)`) keyframes
                      x_0..x_{i-1} (i, V, 3, H, W) and their segmentations (i, V, H, W), the
                      primitives 1..i-1 between them float32 (i-1, 6)
+    episode_seg      (with segmentations, unless `with_fields(episode=False)`) the segmentations
+                     of all the episode's keyframes x_0..x_K (K + 1, V, H, W)
 
 `dataset.with_fields(frames, segmentation, prompt)` gives a copy whose samples hold only some
 of the images (and optionally no segmentations or prompt), for a consumer that needs less.
@@ -141,6 +141,7 @@ class KeyframeDataset(Dataset):
         self.segmentation = True
         self.prompt = True
         self.history = False
+        self.episode = True
         roots = _as_list(paths)
         if not roots:
             raise DemoFileError("KeyframeDataset", "no paths given")
@@ -179,20 +180,22 @@ class KeyframeDataset(Dataset):
         self._reset_process_state()
 
     def with_fields(self, frames: Sequence[str] = IMAGE_KEYS, segmentation: bool = True,
-                    prompt: bool = True, history: bool = False) -> "KeyframeDataset":
+                    prompt: bool = True, history: bool = False, episode: bool = False) -> "KeyframeDataset":
         """A copy of this dataset (same index, files opened anew) whose samples hold only the
         images `frames` (a subset of x0, x_prev, x_cur, x_next), their segmentations only with
         `segmentation`, the residual mask only when both x_prev and x_cur are read, and the
         prompt only with `prompt`; everything else a sample holds stays. Reading less is what
         makes a training stage that needs two images not wait for the other two. `history`
         adds the episode so far (`history_rgb`, `history_seg`, `history_actions`), for a policy
-        that reads the whole trajectory."""
+        that reads the whole trajectory; `episode` (with `segmentation`) the segmentations of all
+        the episode's keyframes (`episode_seg`)."""
         unknown = [f for f in frames if f not in IMAGE_KEYS]
         if unknown or not frames:
             raise ValueError(f"frames must be a non-empty subset of {list(IMAGE_KEYS)}, got {list(frames)}")
         other = copy.copy(self)
         other.frames = tuple(f for f in IMAGE_KEYS if f in frames)
         other.segmentation, other.prompt, other.history = bool(segmentation), bool(prompt), bool(history)
+        other.episode = bool(episode) and other.segmentation
         other._reset_process_state()
         return other
 
@@ -482,7 +485,7 @@ class KeyframeDataset(Dataset):
             all_frames = dict(zip(IMAGE_KEYS, (0, step - 1, step, min(step + 1, k))))
             frames = [all_frames[key] for key in self.frames]
             wanted = sorted(set(frames) | (set(range(step)) if self.history else set()))
-            seg_wanted = sorted(set(wanted) | {k})
+            seg_wanted = sorted(set(wanted) | (set(range(k + 1)) if self.episode else set()))
             rgb, seg = [], []
             for v in self.views:
                 rgb.append(read_array(info.path, g[f"keyframes/{v}/rgb"], wanted))
@@ -501,8 +504,8 @@ class KeyframeDataset(Dataset):
             sample[key] = rgb[at[f]]
             if seg is not None:
                 sample[SEG_KEYS[IMAGE_KEYS.index(key)]] = seg[at_seg[f]]
-        if seg is not None:
-            sample["seg_last"] = seg[at_seg[k]]
+        if seg is not None and self.episode:
+            sample["episode_seg"] = seg[[at_seg[f] for f in range(k + 1)]]
         if self.history:  # keyframes 0..i-1 and the primitives 1..i-1 between them
             sample["history_rgb"] = rgb[[at[f] for f in range(step)]]
             if seg is not None:

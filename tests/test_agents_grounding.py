@@ -8,7 +8,7 @@ import torch
 
 from agents.alignment import AlignmentModel
 from agents.config import CoTDiffusionConfig
-from agents.grounding import GroundingNet, grounding_targets, planner_maps, prompt_slots
+from agents.grounding import GroundingNet, grounding_targets, planner_maps, prompt_slots, unordered_next_moves
 from agents.planner import forward_backward_batch
 from cotd_maniskill import gen_demos
 from cotd_maniskill.dataset import KeyframeDataset, collate
@@ -120,9 +120,42 @@ def test_any_unplaced_source_scores_the_set_of_valid_next_sources():
     assert default["source_hit"] == 0.0 and default["source_loss"] > 20
 
 
-def test_any_unplaced_source_reads_the_last_keyframe_and_the_planner_reads_the_demonstrated_source(dataset):
-    """The alignment stage takes its choices from the episode's last keyframe (`seg_last`) and
-    needs it; the planner's training maps put the source map on the demonstrated object only."""
+def test_the_unordered_next_moves_stop_at_a_new_phase_and_skip_an_occupied_landing():
+    """Rearrange then restore: A, B to their goals (B's goal held by distractor D, moved first),
+    then A and B back. From the start D and A may go next (B's goal is taken); after D, A and B;
+    from the restore on, A and B again, never a move of the other phase."""
+    a, b, d = 1, 2, 3
+    frames = torch.zeros(6, 12, 12, dtype=torch.long)
+    frames[0, 0:2, 0:2], frames[0, 0:2, 5:7], frames[0, 8:10, 8:10] = a, b, d  # start; D on B's goal
+    frames[1] = frames[0]
+    frames[1][frames[1] == d] = 0
+    frames[1, 5:7, 0:2] = d  # D moved away
+    frames[2] = frames[1]
+    frames[2][frames[2] == a] = 0
+    frames[2, 10:12, 0:2] = a  # A to its goal
+    frames[3] = frames[2]
+    frames[3][frames[3] == b] = 0
+    frames[3, 8:10, 8:10] = b  # B to its goal, where D was
+    frames[4] = frames[3]
+    frames[4][frames[4] == a] = 0
+    frames[4, 0:2, 0:2] = a  # A back
+    frames[5] = frames[4]
+    frames[5][frames[5] == b] = 0
+    frames[5, 0:2, 5:7] = b  # B back
+    table = {a: {}, b: {}, d: {}}
+    assert sorted(unordered_next_moves(frames, 0, table, 2)) == [a, d]
+    after_d = unordered_next_moves(frames, 1, table, 2)
+    assert sorted(after_d) == [a, b]
+    assert torch.equal(after_d[b][0], frames[1] == b) and torch.equal(after_d[b][1], frames[3] == b)
+    assert sorted(unordered_next_moves(frames, 2, table, 2)) == [b]  # A's move back is the next phase
+    assert sorted(unordered_next_moves(frames, 3, table, 2)) == [a, b]
+    assert sorted(unordered_next_moves(frames, 4, table, 2)) == [b]
+    assert unordered_next_moves(frames, 5, table, 2) == {}
+
+
+def test_any_unplaced_source_reads_the_episode_and_the_planner_reads_the_demonstrated_source(dataset):
+    """The alignment stage takes its choices from the episode's keyframes (`episode_seg`) and
+    needs them; the planner's training maps put the source map on the demonstrated object only."""
     from agents.policy import CoTDiffusionPolicy
 
     torch.manual_seed(0)
@@ -132,11 +165,12 @@ def test_any_unplaced_source_reads_the_last_keyframe_and_the_planner_reads_the_d
     t = {k: batch[k] for k in KEYS}
     with torch.no_grad():
         _, info = policy.alignment.grounding_loss(batch, t)
-    assert 0 <= info["source_demo_hit"] <= info["source_hit"] <= 1
-    # pick-in-order's objects are all where the episode leaves them except those still to visit
-    assert info["source_chance"] > 0
-    with pytest.raises(KeyError, match="seg_last"):
-        policy.alignment.grounding_loss({k: v for k, v in batch.items() if k != "seg_last"}, t)
+    assert 0 <= info["source_demo_hit"] <= info["source_hit"] <= 1 and info["source_chance"] > 0
+    with torch.no_grad():
+        free = policy.alignment.grounding_loss(batch, t, teacher_forced=False)[1]
+    assert 0 <= free["step_hit"] <= 1
+    with pytest.raises(KeyError, match="episode_seg"):
+        policy.alignment.grounding_loss({k: v for k, v in batch.items() if k != "episode_seg"}, t)
     hint = policy.demonstrated_source(batch)
     assert hint.shape == batch["seg_prev"][:, 0].shape and hint.flatten(1).any(1).any()
     spatial, _ = policy.grounding_maps(batch["x0"], batch["x_prev"], batch["step"] - 1, batch["prompt"],

@@ -60,7 +60,7 @@ def test_sample_shapes_and_dtypes(dataset):
         s = dataset[index]
         for key in ("x0", "x_prev", "x_cur", "x_next"):
             assert s[key].shape == (2, 3, RES, RES) and s[key].dtype == torch.uint8, key
-        for key in ("seg0", "seg_prev", "seg_cur", "seg_next", "seg_last"):
+        for key in ("seg0", "seg_prev", "seg_cur", "seg_next"):
             assert s[key].shape == (2, RES, RES) and s[key].dtype == torch.int64, key
         assert s["residual_mask"].shape == (2, RES, RES) and s["residual_mask"].dtype == torch.bool
         assert s["action"].shape == (6,) and s["action"].dtype == torch.float32
@@ -93,7 +93,7 @@ def test_frames_are_the_stored_keyframes(dataset):
                                  ("x_next", "seg_next", min(i + 1, k))):
                 np.testing.assert_array_equal(s[key][vi].permute(1, 2, 0).numpy(), rgb[f], err_msg=key)
                 np.testing.assert_array_equal(s[skey][vi].numpy(), seg[f], err_msg=skey)
-            np.testing.assert_array_equal(s["seg_last"][vi].numpy(), seg[k], err_msg="seg_last")
+            np.testing.assert_array_equal(s["episode_seg"][:, vi].numpy(), seg, err_msg="episode_seg")
 
 
 def test_residual_mask(dataset):
@@ -137,14 +137,17 @@ def test_with_fields_reads_only_what_is_asked(dataset):
     lean = dataset.with_fields(frames=("x_prev", "x_cur"), segmentation=False, prompt=False)
     assert len(lean) == len(dataset) and lean.files == dataset.files
     s = lean[3]
-    assert {"x_prev", "x_cur"} <= set(s) and not {"x0", "x_next", "seg_prev", "seg_last", "residual_mask",
+    assert {"x_prev", "x_cur"} <= set(s) and not {"x0", "x_next", "seg_prev", "episode_seg", "residual_mask",
                                                    "prompt"} & set(s)
     for key in ("x_prev", "x_cur", "action", "end_effector", "step"):
         assert torch.equal(s[key], full[key]), key
     planner = dataset.with_fields(frames=("x0", "x_prev", "x_cur"))
     p = planner[3]
     assert "x_next" not in p and torch.equal(p["seg0"], full["seg0"]) and p["prompt"]["text"] == full["prompt"]["text"]
-    assert torch.equal(p["residual_mask"], full["residual_mask"]) and torch.equal(p["seg_last"], full["seg_last"])
+    assert torch.equal(p["residual_mask"], full["residual_mask"]) and "episode_seg" not in p
+    aligned = dataset.with_fields(episode=True)[3]
+    assert torch.equal(aligned["episode_seg"], full["episode_seg"])
+    assert torch.equal(aligned["episode_seg"][int(full["step"]) - 1], full["seg_prev"])
     assert "x_next" in dataset[3]  # the original is unchanged
     batch = collate([lean[0], lean[1]])
     assert batch["x_cur"].shape[0] == 2
