@@ -189,10 +189,11 @@ def print_grounding_table(run: Path, results: dict[str, dict[str, float]]) -> No
         if "source_demo_hit" in r:
             print(f"{'':32s} {'':7s} {100 * r['source_demo_hit']:6.0f}% (source: the demonstrated object)")
         if "step_hit" in r:
-            print(f"{'':32s} {'':7s} {100 * r['step_hit']:6.0f}% (step: the source on an object not yet where the "
-                  f"episode leaves it, the destination where that object ends)")
+            print(f"{'':32s} {'':7s} {100 * r['step_hit']:6.0f}% (step: the source on an object the demonstration "
+                  f"moves in the rest of the phase, the destination where that object lands)")
     print("source / dest: share of samples whose most likely pixel is on the moved object before / after "
-          "(source, with grounding.source_any_unplaced: on any object not yet where the episode leaves it); "
+          "(source, with grounding.source_any_unplaced: on any object the demonstration moves in the rest of the "
+          "phase); "
           "chance: a random pixel's; done acc: the done signal's accuracy.")
 
 

@@ -432,10 +432,11 @@ class GroundingConfig(ConfigBase):
     reads where the source object's own features appear in the prompt's scene images and in x_0
     (the source's mean feature under its map, cosine-matched; Transporter's place conditioned on
     the pick), teacher-forced with the demonstrated source in training. `source_any_unplaced`:
-    the source map is scored against every object not yet where the episode leaves it (its
-    last keyframe), not only the one the demonstration moved next (the likelihood of the set:
-    in a rearrangement any such object is a valid next move, and the oracle's order is one of
-    them); the planner's training maps are then read for the demonstrated source (the source
+    the source map is scored against every object the demonstration moves in the rest of the
+    current phase (`grounding.unordered_next_moves`: phases end where an object would move
+    again, as "... then restore" does; an object whose landing is occupied is left out), not
+    only the one it moved next (the likelihood of the set: in a rearrangement any such object
+    is a valid next move, the oracle's order is one of them); the planner's training maps are then read for the demonstrated source (the source
     map restricted to its pixels, the destination conditioned on it), so the subgoal it learns
     to draw agrees with its maps. Off for tasks whose order is part of the goal. Measured:
     docs/results.md#grounding-maps, #rearrange-the-destination-conditioned-on-the-source and
