@@ -436,9 +436,12 @@ class GroundingConfig(ConfigBase):
     current phase (`grounding.unordered_next_moves`: phases end where an object would move
     again, as "... then restore" does; an object whose landing is occupied is left out), not
     only the one it moved next (the likelihood of the set: in a rearrangement any such object
-    is a valid next move, the oracle's order is one of them); the planner's training maps are then read for the demonstrated source (the source
-    map restricted to its pixels, the destination conditioned on it), so the subgoal it learns
-    to draw agrees with its maps. Off for tasks whose order is part of the goal. Measured:
+    is a valid next move, the oracle's order is one of them). Off for tasks whose order is part
+    of the goal. With it, `planner_on_one_source` reads the planner's training maps for the
+    demonstrated source (the source map restricted to its pixels, the destination conditioned
+    on it), so the subgoal it learns to draw agrees with its maps, and the closed loop reads
+    them for the object under the source map's peak; without it the planner trains on the
+    module's own maps, as at test time. Measured:
     docs/results.md#grounding-maps, #rearrange-the-destination-conditioned-on-the-source and
     #rearrange-any-unplaced-object-as-the-next-source."""
 
@@ -457,6 +460,7 @@ class GroundingConfig(ConfigBase):
     min_changed_pixels: int = 2
     destination_from_source: bool = False
     source_any_unplaced: bool = False
+    planner_on_one_source: bool = True
 
     def validate(self):
         self._positive("image_size", "context_dim", "max_assets", "max_steps", "text_buckets", "min_changed_pixels")

@@ -179,11 +179,11 @@ class CoTDiffusionPolicy(nn.Module):
         return planner_condition(prompt_tokens, prompt_mask, z)
 
     def demonstrated_source(self, batch: Mapping[str, Any]) -> torch.Tensor | None:
-        """With `grounding.source_any_unplaced`, the pixels (B, H, W) of the object the
+        """With `grounding.source_any_unplaced` and `planner_on_one_source`, the pixels (B, H, W) of the object the
         demonstration moves from x_{i-1} to x_i, for the planner's training maps; else None (the
         maps are the module's own, as at test time)."""
         grounding = self.alignment.grounding
-        if grounding is None or not grounding.cfg.source_any_unplaced:
+        if grounding is None or not (grounding.cfg.source_any_unplaced and grounding.cfg.planner_on_one_source):
             return None
         v = grounding.cfg.top_view_index
         source, _, valid = grounding_targets(batch["seg_prev"][:, v], batch["seg_cur"][:, v], list(batch["objects"]),
@@ -191,13 +191,13 @@ class CoTDiffusionPolicy(nn.Module):
         return source & valid[:, None, None]
 
     def committed_source(self, source_logits: torch.Tensor, o: Mapping[str, Any]) -> torch.Tensor | None:
-        """With `grounding.source_any_unplaced`, the pixels (1, H, W) of the object under the
+        """With `grounding.source_any_unplaced` and `planner_on_one_source`, the pixels (1, H, W) of the object under the
         source map's most likely pixel (its segmentation id in the observation `o`; the map may
         share its mass among several valid objects, the planner was trained on one): the closed
         loop's stand-in for the demonstrated source of training. None without the option, or
         where that pixel is on no object."""
         grounding = self.alignment.grounding
-        if grounding is None or not grounding.cfg.source_any_unplaced:
+        if grounding is None or not (grounding.cfg.source_any_unplaced and grounding.cfg.planner_on_one_source):
             return None
         seg = o["seg"][:, grounding.cfg.top_view_index]
         peak = int(seg.flatten()[source_logits.flatten().argmax()])

@@ -178,8 +178,12 @@ def test_any_unplaced_source_reads_the_episode_and_the_planner_reads_the_demonst
     given = hint.flatten(1).any(1)
     assert (spatial[:, 0][given][~hint[given]] == 0).all()
     assert torch.allclose(spatial[:, 0][given].flatten(1).amax(1), torch.ones(int(given.sum())))
-    # the default keeps the module's own maps
+    # the default keeps the module's own maps, and so does the option without planner_on_one_source
     assert CoTDiffusionPolicy(tiny(dataset)).demonstrated_source(batch) is None
+    own = CoTDiffusionPolicy(tiny(dataset, **{"grounding.source_any_unplaced": True,
+                                              "grounding.planner_on_one_source": False}))
+    assert own.demonstrated_source(batch) is None
+    assert own.committed_source(torch.zeros(1, *hint.shape[1:]), {"seg": batch["seg_prev"][:1], "object_ids": None}) is None
     # the closed loop commits to the object under the source map's peak, as the planner was trained
     policy.low_level.normalizer.fit(dataset.actions())
     sample = dataset[0]
