@@ -290,7 +290,8 @@ class AlignmentModel(nn.Module):
             raise KeyError("grounding.source_any_unplaced needs the batch's 'episode_seg' (the segmentations of all "
                            "the episode's keyframes: KeyframeDataset.with_fields(episode=True))")
         moves = None
-        if "episode_seg" in batch:  # both streams: from x_{i-1} on, and from x_i on
+        # the valid next moves, for the option's loss or the held-out step hit (not on the default training path)
+        if "episode_seg" in batch and (g.cfg.source_any_unplaced or not teacher_forced):  # both streams
             episodes = [e.to(t["x0"].device)[:, v] for e in batch["episode_seg"]]
             steps = t["step"].tolist()
             moves = [unordered_next_moves(e, i - 1 + later, table, g.cfg.min_changed_pixels)
