@@ -66,7 +66,7 @@ STAGES = ("align", "planner", "low-level")
 STAGE_PART = {"align": "alignment", "planner": "planner", "low-level": "low_level"}
 #: What each stage's `forward` reads of a `KeyframeDataset` sample (`dataset.with_fields(**...)`).
 STAGE_FIELDS = {
-    "align": {"frames": ("x0", "x_prev", "x_cur", "x_next"), "segmentation": True, "prompt": True, "episode": True},
+    "align": {"frames": ("x0", "x_prev", "x_cur", "x_next"), "segmentation": True, "prompt": True},
     "planner": {"frames": ("x0", "x_prev", "x_cur"), "segmentation": True, "prompt": True},
     "low-level": {"frames": ("x_prev", "x_cur"), "segmentation": True, "prompt": False},  # for object recolouring
 }
@@ -131,6 +131,15 @@ class CoTDiffusionPolicy(nn.Module):
     @property
     def device(self) -> torch.device:
         return self.planner.null_token.device
+
+    def stage_fields(self, stage: str) -> dict[str, Any]:
+        """`STAGE_FIELDS[stage]`, plus every keyframe's segmentation (`episode_seg`) for the align
+        stage when `grounding.source_any_unplaced` needs it (read only then: it is per-sample I/O)."""
+        fields = dict(self.STAGE_FIELDS[stage])
+        grounding = getattr(getattr(self, "alignment", None), "grounding", None)
+        if stage == "align" and grounding is not None and grounding.cfg.source_any_unplaced:
+            fields["episode"] = True
+        return fields
 
     def stage_module(self, stage: str) -> nn.Module:
         """The module a stage trains: `alignment` (encoder, S, mask decoder, progress head),

@@ -651,7 +651,7 @@ def train_stage(accelerator: Accelerator, args, cfg: CoTDiffusionConfig, policy:
     # the loader draws its workers' base seed from its own generator, not from the global RNG that
     # the model's noise uses, so that making it anew on resume changes nothing
     # each stage reads only the images it uses (the low-level head: two, no prompt)
-    loader = DataLoader(dataset.with_fields(**policy.STAGE_FIELDS[stage]), batch_sampler=sampler, collate_fn=collate, num_workers=args.workers,
+    loader = DataLoader(dataset.with_fields(**policy.stage_fields(stage)), batch_sampler=sampler, collate_fn=collate, num_workers=args.workers,
                         generator=torch.Generator().manual_seed(stage_seed(args.seed, stage, rank)))
     batches = iter(loader)
     t_last = time.perf_counter()

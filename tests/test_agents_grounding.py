@@ -180,6 +180,8 @@ def test_any_unplaced_source_reads_the_episode_and_the_planner_reads_the_demonst
     assert torch.allclose(spatial[:, 0][given].flatten(1).amax(1), torch.ones(int(given.sum())))
     # the default keeps the module's own maps, and so does the option without planner_on_one_source
     assert CoTDiffusionPolicy(tiny(dataset)).demonstrated_source(batch) is None
+    # only the option's align stage reads every keyframe's segmentation
+    assert policy.stage_fields("align")["episode"] and "episode" not in CoTDiffusionPolicy(tiny(dataset)).stage_fields("align")
     own = CoTDiffusionPolicy(tiny(dataset, **{"grounding.source_any_unplaced": True,
                                               "grounding.planner_on_one_source": False}))
     assert own.demonstrated_source(batch) is None
