@@ -513,7 +513,10 @@ class PlannerConfig(ConfigBase):
     first, then lower it" recipe in one run.
     `grounding_maps` feeds the grounding module's source and destination maps (`agents.grounding`)
     to the UNet as two more input channels beside the image condition (never dropped for
-    classifier-free guidance, like the image); it needs `grounding.enabled`."""
+    classifier-free guidance, like the image); it needs `grounding.enabled`. `grounded_draft`
+    adds three more: the change of a draft of the subgoal read off those maps, the top view with
+    the object under the source peak pasted where the destination map points (`agents.drafts`);
+    it needs `grounding_maps`."""
 
     part: ClassVar[str] = "planner"
     num_views: int = 2
@@ -533,6 +536,7 @@ class PlannerConfig(ConfigBase):
     change_weight_end: float | None = None
     zero_init_output: bool = False
     grounding_maps: bool = False
+    grounded_draft: bool = False
     p_uncond: float = 0.1
     guidance_scale: float = 2.0
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -564,6 +568,8 @@ class PlannerConfig(ConfigBase):
         if self.change_weight_end is not None and not (self.change_weight_end > 0 and self.change_weight > 0):
             self._fail("change_weight_end", f"a schedule needs change_weight and change_weight_end > 0, got "
                                             f"{self.change_weight!r} -> {self.change_weight_end!r}")
+        if self.grounded_draft and not self.grounding_maps:
+            self._fail("grounded_draft", "reads the grounding maps: it needs grounding_maps=true")
         self._fraction("p_uncond")
         if self.guidance_scale < 1:
             self._fail("guidance_scale", f"must be >= 1, got {self.guidance_scale!r}")
@@ -796,6 +802,8 @@ class DataConfig(ConfigBase):
 
 
 DONE_SOURCES = ("progress_head", "grounding")
+#: What the closed loop gives the low-level head as its goal (`InferenceConfig.subgoal_from`).
+SUBGOAL_SOURCES = ("planner", "draft")
 
 
 @dataclass
@@ -811,7 +819,10 @@ class InferenceConfig(ConfigBase):
     subgoals were drawn (`agents.grounding`; needs `grounding.enabled`). `count_reached_only`: the
     count the grounding module sees leaves out the subgoals after which the top view did not
     change (a primitive that was not executed), so that the step is drawn again rather than
-    skipped. `seed` seeds the sampling noise at every `reset`."""
+    skipped. `subgoal_from` says what the low-level head is given: the planner's subgoal, or
+    "draft", the draft read off the grounding maps with no diffusion at all (`agents.drafts`;
+    the ablation that says what the planner adds; needs `grounding.enabled`). `seed` seeds the
+    sampling noise at every `reset`."""
 
     part: ClassVar[str] = "inference"
     sampler: str = "ddim"
@@ -822,11 +833,13 @@ class InferenceConfig(ConfigBase):
     max_subgoals: int | None = None
     done_from: str = "progress_head"
     count_reached_only: bool = False
+    subgoal_from: str = "planner"
     seed: int = 0
 
     def validate(self):
         self._one_of("sampler", SAMPLERS)
         self._one_of("done_from", DONE_SOURCES)
+        self._one_of("subgoal_from", SUBGOAL_SOURCES)
         self._positive("sampling_steps")
         if not 0.0 < self.done_threshold <= 1.0:
             self._fail("done_threshold", f"must be in (0, 1], got {self.done_threshold!r}")
@@ -1045,6 +1058,8 @@ class CoTDiffusionConfig(ConfigBase):
                 problems.append("planner.grounding_maps=true needs grounding.enabled=true")
             if self.inference.done_from == "grounding":
                 problems.append("inference.done_from='grounding' needs grounding.enabled=true")
+            if self.inference.subgoal_from == "draft":
+                problems.append("inference.subgoal_from='draft' needs grounding.enabled=true")
         if problems:
             raise ValueError("CoTDiffusionConfig: the parts disagree: " + "; ".join(problems))
         wrong = [f"{path}={self.get(path)!r}" for path, value in self.FIXED.items() if self.get(path) != value]

@@ -45,6 +45,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from agents.config import PRESETS, ConfigBase, OptimConfig, PlannerConfig
+from agents.drafts import DRAFT_CHANNELS
 from cotd_maniskill.residual import RESIDUAL_THRESHOLD, rgb_changed
 
 # ----------------------------------------------------------------------------------- configs
@@ -123,24 +124,34 @@ def planner_condition(prompt_tokens: torch.Tensor, prompt_mask: torch.Tensor, z_
     return tokens, mask
 
 
-def forward_backward_batch(x_prev, x_cur, cond_tokens, cond_mask, spatial: torch.Tensor | None = None) -> dict:
+def forward_backward_batch(x_prev, x_cur, cond_tokens, cond_mask, spatial: torch.Tensor | None = None,
+                           spatial_backward: torch.Tensor | None = None) -> dict:
     """Keyword arguments of `VisualPlanner.forward` for both generation directions of a batch of
     pairs (x_{i-1}, x_i): forward x_{i-1} -> x_i (direction 0) and backward x_i -> x_{i-1}
     (direction 1), both conditioned on the same z_align^i and P. `spatial`: the forward
     direction's grounding maps (B, 2, H, W) = (source, destination); backward, the two swap
-    (what moves from x_i back to x_{i-1} is where the forward step put it)."""
+    (what moves from x_i back to x_{i-1} is where the forward step put it), unless
+    `spatial_backward` gives the backward direction's own (with a draft, which is drawn from x_i)."""
     b = x_prev.shape[0]
     direction = torch.cat([torch.zeros(b, dtype=torch.long), torch.ones(b, dtype=torch.long)]).to(x_prev.device)
     out = dict(x_cond=torch.cat([x_prev, x_cur]), x_target=torch.cat([x_cur, x_prev]),
                cond_tokens=torch.cat([cond_tokens, cond_tokens]), cond_mask=torch.cat([cond_mask, cond_mask]),
                direction=direction)
     if spatial is not None:
-        out["spatial"] = torch.cat([spatial, spatial.flip(1)])
+        out["spatial"] = torch.cat([spatial, spatial.flip(1) if spatial_backward is None else spatial_backward])
     return out
 
 
 #: Input channels of the grounding maps (`agents.grounding.planner_maps`: source, destination).
 SPATIAL_CHANNELS = 2
+
+
+def spatial_channels(cfg: PlannerConfig) -> int:
+    """The planner's spatial input channels: the grounding maps, and the drafted change of the
+    top view after them with `grounded_draft` (`agents.drafts.draft_channels`)."""
+    if not cfg.grounding_maps:
+        return 0
+    return SPATIAL_CHANNELS + (DRAFT_CHANNELS if cfg.grounded_draft else 0)
 
 
 class VisualPlanner(nn.Module):
@@ -155,7 +166,7 @@ class VisualPlanner(nn.Module):
         channels = 3 * cfg.num_views
         self.unet = UNet2DConditionModel(
             sample_size=cfg.image_size,
-            in_channels=2 * channels + (SPATIAL_CHANNELS if cfg.grounding_maps else 0),
+            in_channels=2 * channels + spatial_channels(cfg),
             out_channels=channels,
             down_block_types=tuple("CrossAttnDownBlock2D" if a else "DownBlock2D" for a in cfg.attention_levels),
             up_block_types=tuple("CrossAttnUpBlock2D" if a else "UpBlock2D" for a in reversed(cfg.attention_levels)),
@@ -235,9 +246,10 @@ class VisualPlanner(nn.Module):
         maps `spatial` (B, 2, H, W); images as `images_to_model` gives them."""
         inputs = [x_t, x_cond]
         if self.cfg.grounding_maps:
-            if spatial is None or spatial.shape != (x_t.shape[0], SPATIAL_CHANNELS, *x_t.shape[-2:]):
-                raise ValueError(f"planner.grounding_maps: needs the grounding maps ({x_t.shape[0]}, "
-                                 f"{SPATIAL_CHANNELS}, {x_t.shape[-2]}, {x_t.shape[-1]}), got "
+            expected = (x_t.shape[0], spatial_channels(self.cfg), *x_t.shape[-2:])
+            if spatial is None or spatial.shape != expected:
+                what = "the grounding maps and the draft" if self.cfg.grounded_draft else "the grounding maps"
+                raise ValueError(f"planner.grounding_maps: needs {what} {expected}, got "
                                  f"{None if spatial is None else tuple(spatial.shape)}")
             inputs.append(spatial.to(x_t.dtype))
         elif spatial is not None:
@@ -311,4 +323,4 @@ class VisualPlanner(nn.Module):
 
 __all__ = ["Config", "OptimConfig", "PlannerConfig", "PRESETS", "VisualPlanner", "planner_condition",
            "forward_backward_batch", "make_optimizer", "make_lr_scheduler", "save_checkpoint", "load_checkpoint",
-           "images_to_model", "model_to_images"]
+           "images_to_model", "model_to_images", "spatial_channels"]

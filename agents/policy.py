@@ -55,6 +55,7 @@ from torch import nn
 from agents import samplers
 from agents.alignment import AlignmentModel
 from agents.config import PART_CONFIGS, CoTDiffusionConfig
+from agents.drafts import draft_channels, draft_subgoal
 from agents.ema import make_ema
 from agents.grounding import grounding_targets, planner_maps, prompt_slots
 from agents.low_level import FailedPicks, LowLevelPolicy, top_view_changed
@@ -164,11 +165,15 @@ class CoTDiffusionPolicy(nn.Module):
         if stage == "planner":
             tokens, mask = self.frozen_condition(batch["x0"], batch["seg0"], batch["x_prev"], batch["seg_prev"],
                                                  batch["end_effector"], batch["prompt"], _object_ids(batch))
-            spatial = None
+            spatial = backward = None
             if self.cfg.planner.grounding_maps:
                 spatial, _ = self.grounding_maps(batch["x0"], batch["x_prev"], batch["step"] - 1, batch["prompt"],
                                                  source_hint=self.demonstrated_source(batch))
-            kwargs = forward_backward_batch(batch["x_prev"], batch["x_cur"], tokens, mask, spatial)
+                if self.cfg.planner.grounded_draft:  # backward: the object moved back, drafted from x_i
+                    ids = _object_ids(batch)
+                    backward = self.with_draft(spatial.flip(1), batch["x_cur"], batch["seg_cur"], ids)
+                    spatial = self.with_draft(spatial, batch["x_prev"], batch["seg_prev"], ids)
+            kwargs = forward_backward_batch(batch["x_prev"], batch["x_cur"], tokens, mask, spatial, backward)
             return self.planner(**kwargs, generator=generator)
         return self.low_level(batch["x_prev"], batch["x_cur"], batch["end_effector"], batch["action"],
                               generator=generator, obs_seg=batch.get("seg_prev"), goal_seg=batch.get("seg_cur"),
@@ -237,6 +242,17 @@ class CoTDiffusionPolicy(nn.Module):
         finally:
             grounding.train(was_training)
         return planner_maps(out), out
+
+    def draft(self, maps: torch.Tensor, rgb: torch.Tensor, seg: torch.Tensor, object_ids) -> torch.Tensor:
+        """The subgoal drafted from the grounding maps (`agents.drafts.draft_subgoal`, on the
+        grounding module's top view): uint8 (B, V, 3, H, W)."""
+        return draft_subgoal(rgb, seg, maps, object_ids, self.cfg.grounding.top_view_index)
+
+    def with_draft(self, maps: torch.Tensor, rgb: torch.Tensor, seg: torch.Tensor, object_ids) -> torch.Tensor:
+        """The planner's spatial input with `planner.grounded_draft`: the maps (B, 2, H, W), then the
+        drafted change of the top view (B, 3, H, W)."""
+        draft = self.draft(maps, rgb, seg, object_ids)
+        return torch.cat([maps, draft_channels(rgb, draft, self.cfg.grounding.top_view_index).to(maps)], dim=1)
 
     def prepare_stage(self, stage: str, dataset) -> None:
         """Fit what a stage needs from its training data before its first step: the low-level
@@ -330,7 +346,7 @@ class CoTDiffusionPolicy(nn.Module):
         obs0, obs0_mask = loop["obs0"]
         z = self.alignment.alignment(obs0, obs0_mask, tokens, mask, loop["prompt_tokens"], loop["prompt_mask"])
         done_logit, progress = self.alignment.progress_head(z)
-        spatial = None
+        spatial = maps = None
         if loop["last_rgb"] is not None and (not cfg.inference.count_reached_only
                                              or top_view_changed(loop["last_rgb"], o["rgb"],
                                                                  cfg.grounding.top_view_index)):
@@ -344,6 +360,7 @@ class CoTDiffusionPolicy(nn.Module):
                                                         [loop["prompt"]], source_hint=committed)
             if cfg.inference.done_from == "grounding":
                 done_logit = grounded["done"]
+            maps = spatial
             spatial = spatial if cfg.planner.grounding_maps else None
         done_prob = torch.sigmoid(done_logit).item()
         self.last_info = {"done_prob": done_prob, "progress": progress.item(), "subgoals": loop["subgoals"],
@@ -353,8 +370,13 @@ class CoTDiffusionPolicy(nn.Module):
         if says_done or (limit is not None and loop["subgoals"] >= limit):
             self.last_info["done"] = True
             return None
-        cond, cond_mask = planner_condition(loop["prompt_tokens"], loop["prompt_mask"], z)
-        subgoal = self.subgoal(o["rgb"], cond, cond_mask, generator=loop["generator"], spatial=spatial)
+        if cfg.inference.subgoal_from == "draft":
+            subgoal = self.draft(maps, o["rgb"], o["seg"], o["object_ids"])
+        else:
+            if spatial is not None and cfg.planner.grounded_draft:
+                spatial = self.with_draft(spatial, o["rgb"], o["seg"], o["object_ids"])
+            cond, cond_mask = planner_condition(loop["prompt_tokens"], loop["prompt_mask"], z)
+            subgoal = self.subgoal(o["rgb"], cond, cond_mask, generator=loop["generator"], spatial=spatial)
         failed = loop["failed_picks"]
         failed.observe(o["rgb"][0])
         action = self.low_level.act(o["rgb"], subgoal, o["end_effector"], generator=loop["generator"],

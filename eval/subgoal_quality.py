@@ -187,6 +187,8 @@ def sample_condition(policy: CoTDiffusionPolicy, s: dict[str, Any]):
     spatial = None
     if policy.cfg.planner.grounding_maps:
         spatial, _ = policy.grounding_maps(o0["rgb"], o["rgb"], torch.tensor([int(s["step"]) - 1]), [s["prompt"]])
+        if policy.cfg.planner.grounded_draft:
+            spatial = policy.with_draft(spatial, o["rgb"], o["seg"], o["object_ids"])
     return o, cond, cond_mask, spatial
 
 
