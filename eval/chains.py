@@ -211,7 +211,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     level = check_level(args.level)
     if args.chains < 1:
         p.error("--chains must be >= 1")
-    policies = policy_specs(args.run, args.policy, args.low_level, args.sampler, args.sampling_steps)
+    policies = policy_specs(args.run, args.policy, args.low_level, args.sampler, args.sampling_steps,
+                                   args.subgoal_from)
     seeds = list(range(args.seed, args.seed + args.chains))
     for pol in policies:
         check_seeds(pol.spec, TASK, seeds)

@@ -34,6 +34,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from agents.runs import TRAINED_STEPS, run_method, trained_steps
+from agents.config import SUBGOAL_SOURCES
 from agents.samplers import SAMPLERS
 from eval.policies import LOW_LEVELS, POLICY_KINDS, PolicyError, PolicySpec, image_spec, policy_dir
 from eval.runner import DEFAULT_EVAL_SEED, LEVELS, SeedOverlapError, check_seeds, check_setting
@@ -67,6 +68,9 @@ def add_policy_args(p: argparse.ArgumentParser, default_kinds: Sequence[str], ru
                         "oracle's own primitive: a check of the loop, needs no run); default learned")
     g.add_argument("--sampler", default=None, choices=SAMPLERS.names(), help="override the runs' subgoal sampler")
     g.add_argument("--sampling-steps", type=int, default=None, help="override the runs' sampling steps")
+    g.add_argument("--subgoal-from", default=None, choices=SUBGOAL_SOURCES,
+                   help="override what the runs' low-level head is given: the planner's subgoal, or draft, the "
+                        "subgoal drafted from the grounding maps with no planner (agents.drafts; the ablation)")
     g.add_argument("--camera-size", type=int, default=None,
                    help="render size of policies without a checkpoint (default: the first run's image size, "
                         "else 64); checkpointed policies render at their training size")
@@ -136,7 +140,8 @@ def planner_trained(run: str) -> bool:
 
 
 def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence[str] = ("learned",),
-                 sampler: str | None = None, sampling_steps: int | None = None) -> list[Policy]:
+                 sampler: str | None = None, sampling_steps: int | None = None,
+                 subgoal_from: str | None = None) -> list[Policy]:
     """The policies named on a command line (see the module docstring). A run without a
     checkpoint raises `PolicyError` (from `policy_dir`), before anything runs."""
     runs = [str(r) for r in runs]
@@ -158,7 +163,8 @@ def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence
             for r in planned:
                 by_method.setdefault(run_method(r), []).append(r)
             for method, method_runs in by_method.items():
-                trained = [make_spec(kind=name, run=r, sampler=sampler, sampling_steps=sampling_steps)
+                trained = [make_spec(kind=name, run=r, sampler=sampler, sampling_steps=sampling_steps,
+                                     subgoal_from=subgoal_from)
                            for r in method_runs]
                 group = f"{method} ({len(trained)} runs)" if len(trained) > 1 else None
                 out += [Policy(s, group or s.label) for s in trained]

@@ -59,7 +59,8 @@ class PolicySpec:
     """A picklable description of a policy; each worker builds its own (`make_agent`).
 
     run: a training run directory (RUN, with RUN/policy) or a policy directory itself.
-    sampler / sampling_steps / guidance_scale: override the checkpoint's inference settings.
+    sampler / sampling_steps / guidance_scale / subgoal_from: override the checkpoint's inference
+    settings (`subgoal_from="draft"`: the subgoal drafted from the grounding maps, no planner).
     name: the label in tables and plots (default: derived from kind and run)."""
 
     kind: str
@@ -68,6 +69,7 @@ class PolicySpec:
     sampler: str | None = None
     sampling_steps: int | None = None
     guidance_scale: float | None = None
+    subgoal_from: str | None = None
     device: str = "cpu"
     name: str | None = None
 
@@ -152,6 +154,8 @@ def load_run_policy(spec: PolicySpec):
         overrides["inference.sampling_steps"] = spec.sampling_steps
     if spec.guidance_scale is not None:
         overrides["planner.guidance_scale"] = spec.guidance_scale
+    if spec.subgoal_from is not None:
+        overrides["inference.subgoal_from"] = spec.subgoal_from
     if overrides:
         policy.cfg = policy.cfg.with_overrides(**overrides)
     policy.eval()
@@ -331,7 +335,8 @@ class TrainedRunKind(PolicyKind):
 
     @classmethod
     def label(cls, spec: PolicySpec) -> str:
-        return f"{run_method(spec.run)}:{Path(spec.run).name}"  # the method it was trained with
+        label = f"{run_method(spec.run)}:{Path(spec.run).name}"  # the method it was trained with
+        return label if spec.subgoal_from in (None, "planner") else f"{label}[{spec.subgoal_from}]"
 
     @classmethod
     def make_agent(cls, spec: PolicySpec, make_env) -> Agent:

@@ -165,6 +165,18 @@ def test_cotd_and_learned_head_policies_run(tiny_run, tmp_path):
         assert r["subgoals"] >= 1 or r["failure"] == "policy said done before success"
 
 
+def test_a_run_acts_on_its_drafted_subgoals_when_told(tiny_run):
+    """`--subgoal-from draft`: the loop runs on the drafts of the grounding maps, under its own label."""
+    from eval.policies import load_run_policy
+
+    spec = PolicySpec("cotd", run=str(tiny_run), subgoal_from="draft")
+    assert spec.label.endswith("[draft]") and PolicySpec("cotd", run=str(tiny_run)).label == spec.label[:-7]
+    assert load_run_policy(spec).cfg.inference.subgoal_from == "draft"
+    (r,) = run_episodes(spec, "reasoning", "L1", None, SEEDS[:1], camera_size=RES, progress=False)
+    assert r["error"] is None, r["error"]
+    assert r["primitives"] >= 1 or r["failure"] == "policy said done before success"
+
+
 def test_training_seeds_are_refused(tiny_run, demos):
     trained = KeyframeDataset(demos).seeds()[TASK]["train"]
     assert json.loads((tiny_run / "data.json").read_text())["seeds"][TASK]["train"] == trained
