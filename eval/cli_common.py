@@ -166,7 +166,8 @@ def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence
                 trained = [make_spec(kind=name, run=r, sampler=sampler, sampling_steps=sampling_steps,
                                      subgoal_from=subgoal_from)
                            for r in method_runs]
-                group = f"{method} ({len(trained)} runs)" if len(trained) > 1 else None
+                drafted = f"[{subgoal_from}]" if subgoal_from not in (None, "planner") else ""
+                group = f"{method}{drafted} ({len(trained)} runs)" if len(trained) > 1 else None
                 out += [Policy(s, group or s.label) for s in trained]
         elif name in kinds:
             for low in dict.fromkeys(low_levels if kind.takes_low_level else ("learned",)):

@@ -172,6 +172,12 @@ def test_a_run_acts_on_its_drafted_subgoals_when_told(tiny_run):
     spec = PolicySpec("cotd", run=str(tiny_run), subgoal_from="draft")
     assert spec.label.endswith("[draft]") and PolicySpec("cotd", run=str(tiny_run)).label == spec.label[:-7]
     assert load_run_policy(spec).cfg.inference.subgoal_from == "draft"
+    from eval.cli_common import policy_specs
+
+    other = tiny_run.parent / "other"  # a second training seed: the group keeps the [draft] mark
+    shutil.copytree(tiny_run, other)
+    assert {p.group for p in policy_specs([str(tiny_run), str(other)], ["cotd"], subgoal_from="draft")} == {
+        "cotd[draft] (2 runs)"}
     (r,) = run_episodes(spec, "reasoning", "L1", None, SEEDS[:1], camera_size=RES, progress=False)
     assert r["error"] is None, r["error"]
     assert r["primitives"] >= 1 or r["failure"] == "policy said done before success"
