@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import math
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -31,6 +32,7 @@ from agents.config import (PART_CONFIGS, AlignmentConfig, ConfigBase, MaskDecode
                            check_embed_dims)
 from agents.encoder import MultimodalEncoder
 from agents.grounding import GroundingNet, grounding_targets, prompt_slots, unordered_next_moves
+from agents.top_view_maps import recolour_objects
 from agents.layers import CrossAttentionBlock, SelfAttentionBlock, concat_packed, last_token, pack, mlp
 from cotd_maniskill.residual import RESIDUAL_THRESHOLD, residual_mask
 
@@ -185,6 +187,26 @@ def chosen_step_hit(out: dict, seg: torch.Tensor, moves: list[dict], valid: torc
     return sum(hits) / len(hits)
 
 
+def recoloured_for_grounding(t: dict[str, torch.Tensor], slots, objects: list, cfg) -> tuple[dict, object]:
+    """`grounding.object_colour_augment`: a share of the samples with every object recoloured
+    alike in x_0, x_{i-1}, x_i (their top views) and in the prompt's images of it
+    (`agents.top_view_maps.recolour_objects`; the prompt images carry the scene's segmentation
+    ids). The module then has to match an object to its prompt image by what stays, its shape
+    and its texture's pattern, not by the colours of the training objects, which the L2 levels
+    change (held out on pick-in-order L2 without it: the source 27 %, at L1 97 %)."""
+    v = cfg.top_view_index
+    frames = ("x0", "x_prev", "x_cur")
+    scene = torch.stack([t[k][:, v] for k in frames], 1)
+    scene_seg = torch.stack([t[s][:, v] for s in ("seg0", "seg_prev", "seg_cur")], 1)
+    ids = [[int(k) for k in o] for o in objects]
+    scene, prompt = recolour_objects([(scene, scene_seg), (slots.rgb, slots.seg)], ids, cfg.object_colour_augment)
+    t = dict(t)
+    for j, k in enumerate(frames):
+        t[k] = t[k].clone()
+        t[k][:, v] = scene[:, j]
+    return t, replace(slots, rgb=prompt)
+
+
 class AlignmentModel(nn.Module):
     """The first stage of Algorithm 1: the multimodal encoder, S, the mask decoder and the
     done / progress head. `cfgs` = {part: config} (e.g. `preset_configs("cpu-tiny")`; parts
@@ -278,6 +300,8 @@ class AlignmentModel(nn.Module):
                            "of each sample); set grounding.enabled=false to pre-train without it")
         v = g.cfg.top_view_index
         slots = prompt_slots(list(batch["prompt"]), g.cfg, t["x0"].device)
+        if self.training and g.cfg.object_colour_augment > 0:
+            t, slots = recoloured_for_grounding(t, slots, list(batch["objects"]), g.cfg)
         objects = list(batch["objects"]) * 2
         source, destination, valid = grounding_targets(
             torch.cat([t["seg_prev"][:, v], t["seg_cur"][:, v]]), torch.cat([t["seg_cur"][:, v], t["seg_next"][:, v]]),

@@ -441,9 +441,13 @@ class GroundingConfig(ConfigBase):
     demonstrated source (the source map restricted to its pixels, the destination conditioned
     on it), so the subgoal it learns to draw agrees with its maps, and the closed loop reads
     them for the object under the source map's peak; without it the planner trains on the
-    module's own maps, as at test time. Measured:
-    docs/results.md#grounding-maps, #rearrange-the-destination-conditioned-on-the-source and
-    #rearrange-any-unplaced-object-as-the-next-source."""
+    module's own maps, as at test time. `object_colour_augment`: the share of alignment samples
+    whose objects each get a random colour, the same in x_0, the current images and the prompt's
+    images (`agents.alignment.recoloured_for_grounding`), so that the template match cannot lean
+    on the training objects' colours. Measured:
+    docs/results.md#grounding-maps, #rearrange-the-destination-conditioned-on-the-source,
+    #rearrange-any-unplaced-object-as-the-next-source and
+    #a-drawn-draft-of-the-subgoal-from-the-grounding-maps."""
 
     part: ClassVar[str] = "grounding"
     enabled: bool = False
@@ -461,6 +465,7 @@ class GroundingConfig(ConfigBase):
     destination_from_source: bool = False
     source_any_unplaced: bool = False
     planner_on_one_source: bool = True
+    object_colour_augment: float = 0.0
 
     def validate(self):
         self._positive("image_size", "context_dim", "max_assets", "max_steps", "text_buckets", "min_changed_pixels")
@@ -476,6 +481,8 @@ class GroundingConfig(ConfigBase):
         for name in ("map_loss_weight", "done_loss_weight"):
             if getattr(self, name) < 0:
                 self._fail(name, f"must be >= 0, got {getattr(self, name)!r}")
+        if not 0.0 <= self.object_colour_augment <= 1.0:
+            self._fail("object_colour_augment", f"a share of the samples, in [0, 1]; got {self.object_colour_augment!r}")
 
 
 PREDICTION_TYPES = ("epsilon", "v_prediction", "sample")

@@ -63,7 +63,8 @@ class PromptSlots:
     """The prompt images of a batch as the grounding module reads them: top views `rgb`
     (B, A, 3, H, W) uint8, their objects' pixels `mask` (B, A, H, W) bool, `filled` (B, A) bool,
     `scene` (B, A) bool (a scene image, drawn by the observation's camera), and the prompt's
-    words as hashed buckets (`words`, flat, with `offsets` per sample, for `nn.EmbeddingBag`)."""
+    words as hashed buckets (`words`, flat, with `offsets` per sample, for `nn.EmbeddingBag`);
+    `seg` (B, A, H, W) the images' segmentation ids (the scene's own ids)."""
 
     rgb: torch.Tensor
     mask: torch.Tensor
@@ -71,6 +72,7 @@ class PromptSlots:
     scene: torch.Tensor
     words: torch.Tensor
     offsets: torch.Tensor
+    seg: torch.Tensor
 
 
 def _array(value) -> torch.Tensor:
@@ -84,6 +86,7 @@ def prompt_slots(prompts: Sequence[Mapping[str, Any]], cfg: GroundingConfig, dev
     b = len(prompts)
     rgb = torch.zeros(b, a_max, 3, size, size, dtype=torch.uint8)
     mask = torch.zeros(b, a_max, size, size, dtype=torch.bool)
+    seg_ids = torch.zeros(b, a_max, size, size, dtype=torch.long)
     filled = torch.zeros(b, a_max, dtype=torch.bool)
     scene = torch.zeros(b, a_max, dtype=torch.bool)
     words: list[int] = []
@@ -105,6 +108,7 @@ def prompt_slots(prompts: Sequence[Mapping[str, Any]], cfg: GroundingConfig, dev
             ids = torch.tensor([int(k) for k in asset.get("segmentation_ids", {})], dtype=torch.long)
             rgb[i, j] = image.to(torch.uint8)
             mask[i, j] = torch.isin(seg.long(), ids)
+            seg_ids[i, j] = seg.long()
             filled[i, j] = True
             scene[i, j] = asset.get("kind") == "scene"
         text = " ".join(piece for kind, piece in segments if kind == "text").lower()
@@ -112,7 +116,7 @@ def prompt_slots(prompts: Sequence[Mapping[str, Any]], cfg: GroundingConfig, dev
         words.extend(zlib.crc32(w.encode()) % cfg.text_buckets for w in WORD.findall(text))
     return PromptSlots(rgb.to(device), mask.to(device), filled.to(device), scene.to(device),
                        torch.tensor(words, dtype=torch.long, device=device),
-                       torch.tensor(offsets, dtype=torch.long, device=device))
+                       torch.tensor(offsets, dtype=torch.long, device=device), seg_ids.to(device))
 
 
 def grounding_targets(seg_from: torch.Tensor, seg_to: torch.Tensor, objects: Sequence[Mapping[int, Any]],

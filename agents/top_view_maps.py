@@ -242,18 +242,27 @@ def random_object_colours(obs_rgb: torch.Tensor, goal_rgb: torch.Tensor, obs_seg
     gray table, a cyan one where only bases were cyan); the maps must find where an object left and
     appeared whatever it looks like, which `random_colours` (one change for the whole image) does
     not teach."""
-    b = obs_rgb.shape[0]
+    return tuple(recolour_objects([(obs_rgb, obs_seg), (goal_rgb, goal_seg)], object_ids, share, generator))
+
+
+def recolour_objects(groups, object_ids, share: float, generator: torch.Generator | None = None) -> list[torch.Tensor]:
+    """`random_object_colours` over any number of image groups of the same samples: `groups` a
+    list of (rgb uint8 (B, N, 3, H, W), segmentation (B, N, H, W)); each chosen sample's objects
+    get one new colour in every image of every group (m, the object's mean colour, pooled over
+    all of them). Returns the recoloured rgb of each group."""
+    first = groups[0][0]
+    b = first.shape[0]
     device = generator.device if generator is not None else None
 
     def uniform(*shape):
-        return torch.rand(*shape, generator=generator, device=device).to(obs_rgb.device)
+        return torch.rand(*shape, generator=generator, device=device).to(first.device)
 
-    obs_out, goal_out = obs_rgb.clone(), goal_rgb.clone()
-    grey_axis = torch.ones(3, device=obs_rgb.device) / 3 ** 0.5
+    outs = [rgb.clone() for rgb, _ in groups]
+    grey_axis = torch.ones(3, device=first.device) / 3 ** 0.5
     for i in torch.nonzero(uniform(b) < share).flatten().tolist():
         for obj in object_ids[i]:
-            in_obs, in_goal = obs_seg[i] == obj, goal_seg[i] == obj  # (V, H, W)
-            pixels = torch.cat([obs_rgb[i].permute(0, 2, 3, 1)[in_obs], goal_rgb[i].permute(0, 2, 3, 1)[in_goal]]).float()
+            where = [seg[i] == obj for _, seg in groups]  # (N, H, W) each
+            pixels = torch.cat([rgb[i].permute(0, 2, 3, 1)[w] for (rgb, _), w in zip(groups, where)]).float()
             if not len(pixels):
                 continue
             direction = uniform(3) - 0.5
@@ -262,11 +271,11 @@ def random_object_colours(obs_rgb: torch.Tensor, goal_rgb: torch.Tensor, obs_seg
             colour = 255 * (0.1 + 0.8 * uniform(1)) + 128 * uniform(1) ** 2 * direction
             contrast = 0.5 + uniform(1)
             mean = pixels.mean(dim=0)
-            for images, out, where in ((obs_rgb, obs_out, in_obs), (goal_rgb, goal_out, in_goal)):
+            for (images, _), out, w in zip(groups, outs, where):
                 hwc = out[i].permute(0, 2, 3, 1)  # a view of out[i]
-                new = colour + contrast * (images[i].permute(0, 2, 3, 1)[where].float() - mean)
-                hwc[where] = new.round().clamp(0, 255).to(out.dtype)
-    return obs_out, goal_out
+                new = colour + contrast * (images[i].permute(0, 2, 3, 1)[w].float() - mean)
+                hwc[w] = new.round().clamp(0, 255).to(out.dtype)
+    return outs
 
 
 def random_stacks(obs_rgb: torch.Tensor, goal_rgb: torch.Tensor, obs_seg: torch.Tensor, goal_seg: torch.Tensor,

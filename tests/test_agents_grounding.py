@@ -333,3 +333,42 @@ def test_a_subgoal_after_which_nothing_changed_is_not_counted_as_reached(dataset
         reached.append(policy.last_info["reached"])
     # the second observation equals the first: its primitive moved nothing
     assert reached == ([0, 0, 1] if reached_only else [0, 1, 2])
+
+
+def test_object_colour_augment_recolours_each_object_alike_in_the_scene_and_in_its_prompt_image(dataset):
+    """`grounding.object_colour_augment`: the grounding's inputs (x_0, x_{i-1}, x_i and the prompt
+    images) recoloured per object, one colour for an object everywhere; only in training."""
+    from agents.alignment import recoloured_for_grounding
+    from agents.policy import CoTDiffusionPolicy
+
+    cfg = tiny(dataset, **{"grounding.object_colour_augment": 1.0}).grounding
+    batch = collate([dataset[i] for i in range(2)])
+    t = {k: batch[k] for k in ("x0", "seg0", "x_prev", "seg_prev", "x_cur", "seg_cur")}
+    slots = prompt_slots(list(batch["prompt"]), cfg)
+    torch.manual_seed(0)
+    t2, slots2 = recoloured_for_grounding(t, slots, list(batch["objects"]), cfg)
+    v = cfg.top_view_index
+    assert torch.equal(t2["x0"][:, 1 - v], t["x0"][:, 1 - v])  # only the top view is read, only it changes
+    for i, objects in enumerate(batch["objects"]):
+        on_object = torch.isin(t["seg0"][i, v], torch.tensor(list(objects)))
+        assert torch.equal(t2["x0"][i, v][:, ~on_object], t["x0"][i, v][:, ~on_object])  # the table stays
+        assert not torch.equal(t2["x0"][i, v], t["x0"][i, v])
+        filled = slots.filled[i].nonzero().flatten().tolist()
+        for j in filled:  # a prompt image's object keeps its pattern's offsets from the scene's: one affine map
+            key = int(slots.seg[i, j][slots.mask[i, j]][0])
+            before = torch.cat([t["x0"][i, v].permute(1, 2, 0)[t["seg0"][i, v] == key],
+                                slots.rgb[i, j].permute(1, 2, 0)[slots.seg[i, j] == key]]).float()
+            after = torch.cat([t2["x0"][i, v].permute(1, 2, 0)[t["seg0"][i, v] == key],
+                               slots2.rgb[i, j].permute(1, 2, 0)[slots.seg[i, j] == key]]).float()
+            unclipped = ((after > 0) & (after < 255)).all(1)
+            if unclipped.sum() >= 2:  # the same gain for every pixel of the object, in the scene and the prompt
+                a, b = before[unclipped], after[unclipped]
+                gain = (b - b.mean(0)).norm() / (a - a.mean(0)).norm().clamp_min(1e-6)
+                assert torch.allclose(b - b.mean(0), gain * (a - a.mean(0)), atol=3.0)
+    # held out (eval mode) the inputs are the images as they are
+    policy = CoTDiffusionPolicy(tiny(dataset, **{"grounding.object_colour_augment": 1.0}))
+    policy.alignment.eval()
+    with torch.no_grad():
+        plain = policy.alignment.grounding_loss(batch, {k: batch[k] for k in KEYS})[1]
+        again = policy.alignment.grounding_loss(batch, {k: batch[k] for k in KEYS})[1]
+    assert plain == again
