@@ -156,15 +156,16 @@ def unordered_next_moves(episode: torch.Tensor, frame: int, objects: Mapping[int
     """`grounding.source_any_unplaced`: the moves the demonstration could equally make next from
     keyframe `frame`, from the top-view segmentations (K + 1, H, W) of all its keyframes x_0..x_K:
     {object id: (its pixels in x_frame, its pixels after its move)} for every object it moves in
-    the rest of the current phase, less those whose landing another object occupies in x_frame
-    (a distractor on its goal must go first). Phases split the episode's moves greedily from
+    the rest of the current phase, less those whose landing another object that the episode
+    moves occupies in x_frame (a distractor on its goal must go first; an object that never
+    moves, a container, is a place to land in, not an obstacle). Phases split the episode's moves greedily from
     the start where an object would move a second time ("... then restore" moves each object
     again; a final demand moves one a third time)."""
     moves: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
     in_phase: set[int] = set()
     now = episode[frame]
-    for j in range(1, episode.shape[0]):
-        moved = moved_objects(episode[j - 1], episode[j], objects, min_pixels)
+    moved_at = [moved_objects(episode[j - 1], episode[j], objects, min_pixels) for j in range(1, episode.shape[0])]
+    for j, moved in enumerate(moved_at, start=1):
         if any(key in in_phase for key in moved):  # a new phase from step j
             if moves:
                 break  # the phase that holds step frame + 1 ended at step j - 1
@@ -173,7 +174,8 @@ def unordered_next_moves(episode: torch.Tensor, frame: int, objects: Mapping[int
         if j > frame:
             for key in moved:
                 moves[key] = (now == key, episode[j] == key)
-    others = torch.isin(now, torch.tensor([int(k) for k in objects], dtype=now.dtype, device=now.device))
+    movers = sorted({key for moved in moved_at for key in moved})
+    others = torch.isin(now, torch.tensor(movers, dtype=now.dtype, device=now.device))
     return {key: (before, after) for key, (before, after) in moves.items()
             if int((after & others & (now != key)).sum()) < min_pixels}
 

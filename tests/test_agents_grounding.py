@@ -151,6 +151,12 @@ def test_the_unordered_next_moves_stop_at_a_new_phase_and_skip_an_occupied_landi
     assert sorted(unordered_next_moves(frames, 3, table, 2)) == [a, b]
     assert sorted(unordered_next_moves(frames, 4, table, 2)) == [b]
     assert unordered_next_moves(frames, 5, table, 2) == {}
+    # a container that never moves is where A lands, not an obstacle: A may still go first
+    c = 4
+    shelf = frames[:, 10:12]  # rows 10-11: the container, under whatever lies on it
+    shelf[shelf == 0] = c
+    assert (frames[0, 10:12, 0:2] == c).all() and (frames[2, 10:12, 0:2] == a).all()
+    assert sorted(unordered_next_moves(frames, 0, {**table, c: {}}, 2)) == [a, d]
 
 
 def test_any_unplaced_source_reads_the_episode_and_the_planner_reads_the_demonstrated_source(dataset):
