@@ -139,6 +139,12 @@ def planner_trained(run: str) -> bool:
     return steps is None or steps.get(get_method(run_method(run)).acting_stage, 0) > 0
 
 
+def alignment_trained(run: str) -> bool:
+    """As `planner_trained`, for the alignment stage (the grounding maps that drafts are read off)."""
+    steps = trained_steps(policy_dir(run))
+    return steps is None or steps.get("align", 0) > 0
+
+
 def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence[str] = ("learned",),
                  sampler: str | None = None, sampling_steps: int | None = None,
                  subgoal_from: str | None = None) -> list[Policy]:
@@ -154,10 +160,12 @@ def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence
     for name in POLICY_KINDS:
         kind = POLICY_KINDS.get(name)
         if kind.evaluates_runs:
-            planned = [r for r in runs if planner_trained(r)]
+            # drafted subgoals need the alignment stage and the head, not the planner
+            planned = [r for r in runs if (alignment_trained(r) if subgoal_from == "draft" else planner_trained(r))]
             for r in sorted(set(runs) - set(planned)):
-                print(f"{r}: its planner was never trained (policy/{TRAINED_STEPS}): not evaluated as {name}; "
-                      f"its low-level head still serves --policy oracle-subgoal", file=sys.stderr)
+                print(f"{r}: its planner was never trained (policy/{TRAINED_STEPS}): not evaluated as {name} "
+                      f"(--subgoal-from draft needs only the alignment stage); its low-level head still serves "
+                      f"--policy oracle-subgoal", file=sys.stderr)
             # the runs of one method (training seeds) form one group: a row "cotd (3 runs)", "susie (2 runs)"
             by_method: dict[str, list[str]] = {}
             for r in planned:

@@ -178,6 +178,15 @@ def test_a_run_acts_on_its_drafted_subgoals_when_told(tiny_run):
     shutil.copytree(tiny_run, other)
     assert {p.group for p in policy_specs([str(tiny_run), str(other)], ["cotd"], subgoal_from="draft")} == {
         "cotd[draft] (2 runs)"}
+    # drafts need the alignment stage and the head, not the planner
+    steps = other / "policy" / "trained_steps.json"
+    steps.write_text(json.dumps({**json.loads(steps.read_text()), "planner": 0}))
+    assert [p.spec.run for p in policy_specs([str(other)], ["cotd"], subgoal_from="draft")] == [str(other)]
+    with pytest.raises(Exception, match="no policy to evaluate"):
+        policy_specs([str(other)], ["cotd"])
+    steps.write_text(json.dumps({**json.loads(steps.read_text()), "align": 0}))
+    with pytest.raises(Exception, match="no policy to evaluate"):
+        policy_specs([str(other)], ["cotd"], subgoal_from="draft")
     (r,) = run_episodes(spec, "reasoning", "L1", None, SEEDS[:1], camera_size=RES, progress=False)
     assert r["error"] is None, r["error"]
     assert r["primitives"] >= 1 or r["failure"] == "policy said done before success"
