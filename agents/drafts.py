@@ -4,12 +4,12 @@ where the destination map points. Its pixels are pasted there, shifted, and the 
 is filled with the median colour around it. The other views are copied unchanged.
 
 The planner can read the draft as input channels (`planner.grounded_draft`): the change the
-draft makes is then given to the UNet, in the appearance of the object itself, however unseen
-its texture. Without it the planner must draw the object from what it learned, and it draws
-objects it never saw too faintly for the low-level head to find
-(docs/results.md#a-drawn-draft-of-the-subgoal-from-the-grounding-maps). The closed loop can
-also take the draft itself as the subgoal (`inference.subgoal_from="draft"`), the ablation that
-says what the diffusion adds to it.
+draft makes is then given to the UNet in the appearance of the object itself, however unseen
+its texture, where without it the planner draws the object from what it learned. The closed
+loop can also take the draft itself as the subgoal (`inference.subgoal_from="draft"`), the
+ablation that says what the diffusion adds (measured:
+docs/results.md#a-drawn-draft-of-the-subgoal-from-the-grounding-maps; on rearrange the draft
+alone is ahead of the planner at L1 / L2, on pick-in-order behind it).
 
 A draft moves one object by a shift. It does not turn it, and it does not draw what the object
 uncovers. The source object comes from the observation's segmentation, which the closed loop
