@@ -244,7 +244,7 @@ def test_a_destination_from_the_source_finds_the_source_object_in_the_scene_imag
     flags = torch.zeros(1, cfg.max_assets, dtype=torch.bool)
     flags[0, 0] = True
     slots = prompt_slots([], cfg)
-    slots = type(slots)(rgb, mask, flags, flags.clone(), torch.tensor([1, 2]), torch.tensor([0]))
+    slots = type(slots)(rgb, mask, flags, flags.clone(), torch.tensor([1, 2]), torch.tensor([0]), mask.long())
     red = torch.zeros(1, 32, 32, dtype=torch.bool)
     red[0, 4:9, 4:9] = True
     with torch.no_grad():
