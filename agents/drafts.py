@@ -28,6 +28,8 @@ import torch.nn.functional as F
 LANDING_RADIUS_PX = 4
 #: Width of the ring around the object whose median colour fills the place it leaves.
 FILL_RING_PX = 2
+#: Input channels the draft adds to the planner (`draft_channels`).
+DRAFT_CHANNELS = 3
 
 
 def _landing_point(destination: torch.Tensor) -> torch.Tensor:
@@ -96,8 +98,5 @@ def draft_channels(rgb: torch.Tensor, draft: torch.Tensor, top_view_index: int) 
     change = draft[:, top_view_index].float() - rgb[:, top_view_index].float()
     return change / 255.0
 
-
-#: Input channels the draft adds to the planner (`draft_channels`).
-DRAFT_CHANNELS = 3
 
 __all__ = ["DRAFT_CHANNELS", "draft_channels", "draft_subgoal", "draft_top_view"]
