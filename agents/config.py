@@ -523,7 +523,9 @@ class PlannerConfig(ConfigBase):
     classifier-free guidance, like the image); it needs `grounding.enabled`. `grounded_draft`
     adds three more: the change of a draft of the subgoal read off those maps, the top view with
     the object under the source peak pasted where the destination map points (`agents.drafts`);
-    it needs `grounding_maps`."""
+    it needs `grounding_maps`. `draft_from_demonstration` draws the training drafts from what
+    the demonstration moved (the module's maps stay the other two channels; at test time the
+    drafts are the module's): the planner learns to draw the draft it is given, right or wrong."""
 
     part: ClassVar[str] = "planner"
     num_views: int = 2
@@ -544,6 +546,7 @@ class PlannerConfig(ConfigBase):
     zero_init_output: bool = False
     grounding_maps: bool = False
     grounded_draft: bool = False
+    draft_from_demonstration: bool = False
     p_uncond: float = 0.1
     guidance_scale: float = 2.0
     optim: OptimConfig = field(default_factory=OptimConfig)
@@ -577,6 +580,8 @@ class PlannerConfig(ConfigBase):
                                             f"{self.change_weight!r} -> {self.change_weight_end!r}")
         if self.grounded_draft and not self.grounding_maps:
             self._fail("grounded_draft", "reads the grounding maps: it needs grounding_maps=true")
+        if self.draft_from_demonstration and not self.grounded_draft:
+            self._fail("draft_from_demonstration", "says where the drafts come from: it needs grounded_draft=true")
         self._fraction("p_uncond")
         if self.guidance_scale < 1:
             self._fail("guidance_scale", f"must be >= 1, got {self.guidance_scale!r}")

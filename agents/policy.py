@@ -171,8 +171,10 @@ class CoTDiffusionPolicy(nn.Module):
                                                  source_hint=self.demonstrated_source(batch))
                 if self.cfg.planner.grounded_draft:  # backward: the object moved back, drafted from x_i
                     ids = _object_ids(batch)
-                    backward = self.with_draft(spatial.flip(1), batch["x_cur"], batch["seg_cur"], ids)
-                    spatial = self.with_draft(spatial, batch["x_prev"], batch["seg_prev"], ids)
+                    drawn = self.demonstrated_maps(batch, spatial) if self.cfg.planner.draft_from_demonstration \
+                        else spatial
+                    backward = self.with_draft(spatial.flip(1), batch["x_cur"], batch["seg_cur"], ids, drawn.flip(1))
+                    spatial = self.with_draft(spatial, batch["x_prev"], batch["seg_prev"], ids, drawn)
             kwargs = forward_backward_batch(batch["x_prev"], batch["x_cur"], tokens, mask, spatial, backward)
             return self.planner(**kwargs, generator=generator)
         return self.low_level(batch["x_prev"], batch["x_cur"], batch["end_effector"], batch["action"],
@@ -203,6 +205,17 @@ class CoTDiffusionPolicy(nn.Module):
         source, _, valid = grounding_targets(batch["seg_prev"][:, v], batch["seg_cur"][:, v], list(batch["objects"]),
                                              grounding.cfg.min_changed_pixels)
         return source & valid[:, None, None]
+
+    def demonstrated_maps(self, batch: Mapping[str, Any], maps: torch.Tensor) -> torch.Tensor:
+        """`planner.draft_from_demonstration`: maps (B, 2, H, W) on what the demonstration moved from
+        x_{i-1} to x_i (its pixels before, after), to draw the training drafts from; `maps` (the
+        module's) where nothing moved."""
+        grounding = self.alignment.grounding
+        v = grounding.cfg.top_view_index
+        source, destination, valid = grounding_targets(batch["seg_prev"][:, v], batch["seg_cur"][:, v],
+                                                       list(batch["objects"]), grounding.cfg.min_changed_pixels)
+        shown = torch.stack([source, destination], 1).to(maps.dtype)
+        return torch.where(valid[:, None, None, None], shown, maps)
 
     def committed_source(self, source_logits: torch.Tensor, o: Mapping[str, Any]) -> torch.Tensor | None:
         """With `grounding.source_any_unplaced` and `planner_on_one_source`, the pixels (1, H, W) of the object under the
@@ -248,10 +261,11 @@ class CoTDiffusionPolicy(nn.Module):
         grounding module's top view): uint8 (B, V, 3, H, W)."""
         return draft_subgoal(rgb, seg, maps, object_ids, self.cfg.grounding.top_view_index)
 
-    def with_draft(self, maps: torch.Tensor, rgb: torch.Tensor, seg: torch.Tensor, object_ids) -> torch.Tensor:
+    def with_draft(self, maps: torch.Tensor, rgb: torch.Tensor, seg: torch.Tensor, object_ids,
+                   draft_maps: torch.Tensor | None = None) -> torch.Tensor:
         """The planner's spatial input with `planner.grounded_draft`: the maps (B, 2, H, W), then the
-        drafted change of the top view (B, 3, H, W)."""
-        draft = self.draft(maps, rgb, seg, object_ids)
+        drafted change of the top view (B, 3, H, W), drawn from `draft_maps` (default `maps`)."""
+        draft = self.draft(maps if draft_maps is None else draft_maps, rgb, seg, object_ids)
         return torch.cat([maps, draft_channels(rgb, draft, self.cfg.grounding.top_view_index).to(maps)], dim=1)
 
     def prepare_stage(self, stage: str, dataset) -> None:

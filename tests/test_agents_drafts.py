@@ -145,6 +145,23 @@ def test_a_planner_with_the_draft_trains_and_samples_and_the_loop_can_act_on_the
     assert torch.equal(draft_only.last_subgoal, expected[0])
 
 
+def test_drafts_from_the_demonstration_lie_on_what_moved(dataset):
+    from agents.policy import CoTDiffusionPolicy
+
+    policy = CoTDiffusionPolicy(tiny(dataset, **{"planner.grounded_draft": True,
+                                                 "planner.draft_from_demonstration": True}))
+    batch = collate([dataset[i] for i in range(4)])
+    v = policy.cfg.grounding.top_view_index
+    source, destination, valid = grounding_targets(batch["seg_prev"][:, v], batch["seg_cur"][:, v],
+                                                   list(batch["objects"]), policy.cfg.grounding.min_changed_pixels)
+    module = torch.rand(4, 2, *source.shape[1:])
+    shown = policy.demonstrated_maps(batch, module)
+    assert valid.any() and torch.equal(shown[valid][:, 0].bool(), source[valid])
+    assert torch.equal(shown[valid][:, 1].bool(), destination[valid]) and torch.equal(shown[~valid], module[~valid])
+    loss, _ = policy(batch, "planner")
+    assert torch.isfinite(loss)
+
+
 def test_the_draft_options_need_what_they_read(dataset):
     with pytest.raises(ValueError, match="grounded_draft.*needs grounding_maps=true"):
         tiny(dataset, **{"planner.grounded_draft": True, "planner.grounding_maps": False})
@@ -153,3 +170,5 @@ def test_the_draft_options_need_what_they_read(dataset):
                          "planner.grounding_maps": False, "inference.done_from": "progress_head"})
     with pytest.raises(ValueError, match="planner.*draft"):
         tiny(dataset, **{"inference.subgoal_from": "sketch"})
+    with pytest.raises(ValueError, match="draft_from_demonstration.*needs grounded_draft=true"):
+        tiny(dataset, **{"planner.draft_from_demonstration": True})
