@@ -147,7 +147,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
     policies = cc.policy_specs(args.run, args.policy, args.low_level, args.sampler, args.sampling_steps,
-                                   args.subgoal_from)
+                               args.subgoal_from)
     seeds = list(range(args.seed, args.seed + args.episodes))
     settings = cc.check_all(policies, [(t, lv, args.size) for t in dict.fromkeys(args.tasks) for lv in
                                        dict.fromkeys(args.levels)], seeds)

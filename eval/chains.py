@@ -212,7 +212,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if args.chains < 1:
         p.error("--chains must be >= 1")
     policies = policy_specs(args.run, args.policy, args.low_level, args.sampler, args.sampling_steps,
-                                   args.subgoal_from)
+                            args.subgoal_from)
     seeds = list(range(args.seed, args.seed + args.chains))
     for pol in policies:
         check_seeds(pol.spec, TASK, seeds)

@@ -36,7 +36,8 @@ import numpy as np
 from agents.runs import TRAINED_STEPS, run_method, trained_steps
 from agents.config import SUBGOAL_SOURCES
 from agents.samplers import SAMPLERS
-from eval.policies import LOW_LEVELS, POLICY_KINDS, PolicyError, PolicySpec, image_spec, policy_dir
+from eval.policies import (LOW_LEVELS, POLICY_KINDS, PolicyError, PolicySpec, image_spec, policy_dir,
+                           subgoal_mark)
 from eval.runner import DEFAULT_EVAL_SEED, LEVELS, SeedOverlapError, check_seeds, check_setting
 
 #: z of a two-sided 95% interval.
@@ -174,8 +175,7 @@ def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence
                 trained = [make_spec(kind=name, run=r, sampler=sampler, sampling_steps=sampling_steps,
                                      subgoal_from=subgoal_from)
                            for r in method_runs]
-                drafted = f"[{subgoal_from}]" if subgoal_from not in (None, "planner") else ""
-                group = f"{method}{drafted} ({len(trained)} runs)" if len(trained) > 1 else None
+                group = f"{method}{subgoal_mark(subgoal_from)} ({len(trained)} runs)" if len(trained) > 1 else None
                 out += [Policy(s, group or s.label) for s in trained]
         elif name in kinds:
             for low in dict.fromkeys(low_levels if kind.takes_low_level else ("learned",)):

@@ -98,6 +98,11 @@ class PolicySpec:
         return {**asdict(self), "label": self.label}
 
 
+def subgoal_mark(subgoal_from: str | None) -> str:
+    """What a label adds for a run acting on other subgoals than its planner's: "[draft]"."""
+    return "" if subgoal_from in (None, "planner") else f"[{subgoal_from}]"
+
+
 def check_checkpoint(path: Path, config_class=None) -> Path:
     """Refuse a damaged policy directory before any episode runs, naming the file: a config.json
     that is not a JSON object (or, given the method's `config_class`, not one this code reads: a
@@ -335,8 +340,8 @@ class TrainedRunKind(PolicyKind):
 
     @classmethod
     def label(cls, spec: PolicySpec) -> str:
-        label = f"{run_method(spec.run)}:{Path(spec.run).name}"  # the method it was trained with
-        return label if spec.subgoal_from in (None, "planner") else f"{label}[{spec.subgoal_from}]"
+        # the method it was trained with, the run, and what it acts on when not its planner
+        return f"{run_method(spec.run)}:{Path(spec.run).name}{subgoal_mark(spec.subgoal_from)}"
 
     @classmethod
     def make_agent(cls, spec: PolicySpec, make_env) -> Agent:
