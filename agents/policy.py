@@ -391,13 +391,20 @@ class CoTDiffusionPolicy(nn.Module):
                 spatial = self.with_draft(spatial, o["rgb"], o["seg"], o["object_ids"])
             cond, cond_mask = planner_condition(loop["prompt_tokens"], loop["prompt_mask"], z)
             subgoal = self.subgoal(o["rgb"], cond, cond_mask, generator=loop["generator"], spatial=spatial)
+        loop["last_rgb"] = o["rgb"]
+        return self.act_towards(subgoal, o)
+
+    def act_towards(self, subgoal: torch.Tensor, o: Mapping[str, Any]) -> np.ndarray:
+        """The low-level head's primitive (float32 (6,)) from the observation `o` towards
+        `subgoal`, no pick within `low_level.failed_pick_radius_m` of one that left this scene as it
+        was; counts the subgoal and keeps it as `last_subgoal`."""
+        loop = self._loop
         failed = loop["failed_picks"]
         failed.observe(o["rgb"][0])
         action = self.low_level.act(o["rgb"], subgoal, o["end_effector"], generator=loop["generator"],
                                     failed_picks=failed.tensor(self.device))
         failed.acted(o["rgb"][0], action[0])
         loop["subgoals"] += 1
-        loop["last_rgb"] = o["rgb"]
         self.last_subgoal = subgoal[0]
         self.last_info.update(done=False, subgoals=loop["subgoals"])
         return action[0].float().cpu().numpy()

@@ -142,15 +142,7 @@ class SuSIEPolicy(CoTDiffusionPolicy):
             return None
         o = self._observation(obs)
         subgoal = self.subgoal(o["rgb"], loop["cond"], loop["cond_mask"], generator=loop["generator"])
-        failed = loop["failed_picks"]
-        failed.observe(o["rgb"][0])
-        action = self.low_level.act(o["rgb"], subgoal, o["end_effector"], generator=loop["generator"],
-                                    failed_picks=failed.tensor(self.device))
-        failed.acted(o["rgb"][0], action[0])
-        loop["subgoals"] += 1
-        self.last_subgoal = subgoal[0]
-        self.last_info.update(done=False, subgoals=loop["subgoals"])
-        return action[0].float().cpu().numpy()
+        return self.act_towards(subgoal, o)
 
     def num_parameters(self) -> dict[str, int]:
         parts = {"text_encoder": self.planner.text, "planner": self.planner, "low_level": self.low_level}
