@@ -6,8 +6,10 @@ Policies from the command line (`policy_specs`), of the kinds registered in
 `--policy` is added once (once per `--low-level` for a kind that takes one), in registration
 order: `oracle-subgoal` (the upper bound: oracle keyframes as subgoals, acted on by the FIRST
 run's learned low-level head, or by the oracle's own primitive with `--low-level oracle`, which
-needs no run), `random` (the lower bound). Several runs form one group, "cotd (N runs)", whose
-success is the mean ± std over the runs (several training seeds).
+needs no run), `random` (the lower bound). Several runs of one method and config (`recipe_key`)
+form one group, "cotd (N runs)", whose success is the mean ± std over the runs (several training
+seeds); runs of one method in several configs make one group per config, each named after its
+first run ("cotd:run-a (2 runs)").
 
 Statistics (`success_stats`, `aggregate`), per (group, task, level, size):
 
@@ -24,6 +26,7 @@ Statistics (`success_stats`, `aggregate`), per (group, task, level, size):
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 from collections import defaultdict
@@ -146,6 +149,14 @@ def alignment_trained(run: str) -> bool:
     return steps is None or steps.get("align", 0) > 0
 
 
+def recipe_key(run: str) -> str:
+    """What two runs of one method must share to count as training seeds of one config: their
+    saved policy config, less the paths that name the run itself (the tokenizer's)."""
+    def strip(d):
+        return {k: strip(v) if isinstance(v, dict) else v for k, v in d.items() if k != "tokenizer_path"}
+    return json.dumps(strip(json.loads((policy_dir(run) / "config.json").read_text())), sort_keys=True)
+
+
 def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence[str] = ("learned",),
                  sampler: str | None = None, sampling_steps: int | None = None,
                  subgoal_from: str | None = None) -> list[Policy]:
@@ -167,15 +178,20 @@ def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence
                 print(f"{r}: its planner was never trained (policy/{TRAINED_STEPS}): not evaluated as {name} "
                       f"(--subgoal-from draft needs only the alignment stage); its low-level head still serves "
                       f"--policy oracle-subgoal", file=sys.stderr)
-            # the runs of one method (training seeds) form one group: a row "cotd (3 runs)", "susie (2 runs)"
-            by_method: dict[str, list[str]] = {}
+            # the runs of one method and config (training seeds) form one group: a row "cotd (3 runs)";
+            # where one method comes in several configs, each group is named after its first run
+            by_recipe: dict[tuple[str, str], list[str]] = {}
             for r in planned:
-                by_method.setdefault(run_method(r), []).append(r)
-            for method, method_runs in by_method.items():
+                by_recipe.setdefault((run_method(r), recipe_key(r)), []).append(r)
+            recipes_of = defaultdict(int)
+            for method, _ in by_recipe:
+                recipes_of[method] += 1
+            for (method, _), recipe_runs in by_recipe.items():
                 trained = [make_spec(kind=name, run=r, sampler=sampler, sampling_steps=sampling_steps,
                                      subgoal_from=subgoal_from)
-                           for r in method_runs]
-                group = f"{method}{subgoal_mark(subgoal_from)} ({len(trained)} runs)" if len(trained) > 1 else None
+                           for r in recipe_runs]
+                named = method if recipes_of[method] == 1 else f"{method}:{Path(recipe_runs[0]).name}"
+                group = f"{named}{subgoal_mark(subgoal_from)} ({len(trained)} runs)" if len(trained) > 1 else None
                 out += [Policy(s, group or s.label) for s in trained]
         elif name in kinds:
             for low in dict.fromkeys(low_levels if kind.takes_low_level else ("learned",)):

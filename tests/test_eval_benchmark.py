@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import shutil
 
 import pytest
 
@@ -196,6 +197,20 @@ def test_benchmark_several_runs(runs, tmp_path):
     assert "(2 runs)" in md and "### Per run" in md
     assert {p["group"] for p in json.loads((out / "benchmark.json").read_text())["policies"]} == \
         {"cotd (2 runs)", "oracle-subgoal+seed0"}
+
+
+def test_runs_of_another_config_are_not_pooled_as_seeds(runs, tmp_path):
+    """Runs of one method are one group only where their saved configs agree (the tokenizer's
+    path aside); a run of another config is its own row, and the seeds' group is then named."""
+    other = tmp_path / "other"
+    shutil.copytree(runs[1], other)
+    cfg_path = other / "policy" / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    cfg["inference"]["done_threshold"] = 0.9
+    cfg_path.write_text(json.dumps(cfg))
+    groups = {p.spec.label: p.group for p in cc.policy_specs([*map(str, runs), str(other)], ["cotd"])}
+    assert groups == {"cotd:seed0": "cotd:seed0 (2 runs)", "cotd:seed1": "cotd:seed0 (2 runs)",
+                      "cotd:other": "cotd:other"}
 
 
 def test_main_table_rows_are_policies_and_the_best_method_is_bold():
