@@ -29,7 +29,7 @@ import argparse
 import json
 import math
 import sys
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping, Sequence
@@ -154,7 +154,10 @@ def recipe_key(run: str) -> str:
     saved policy config, less the paths that name the run itself (the tokenizer's)."""
     def strip(d):
         return {k: strip(v) if isinstance(v, dict) else v for k, v in d.items() if k != "tokenizer_path"}
-    return json.dumps(strip(json.loads((policy_dir(run) / "config.json").read_text())), sort_keys=True)
+    try:
+        return json.dumps(strip(json.loads((policy_dir(run) / "config.json").read_text())), sort_keys=True)
+    except (OSError, ValueError):
+        return run  # unreadable: a group of its own, and `make_spec` then names the file
 
 
 def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence[str] = ("learned",),
@@ -183,9 +186,7 @@ def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence
             by_recipe: dict[tuple[str, str], list[str]] = {}
             for r in planned:
                 by_recipe.setdefault((run_method(r), recipe_key(r)), []).append(r)
-            recipes_of = defaultdict(int)
-            for method, _ in by_recipe:
-                recipes_of[method] += 1
+            recipes_of = Counter(method for method, _ in by_recipe)
             for (method, _), recipe_runs in by_recipe.items():
                 trained = [make_spec(kind=name, run=r, sampler=sampler, sampling_steps=sampling_steps,
                                      subgoal_from=subgoal_from)
