@@ -151,12 +151,17 @@ def alignment_trained(run: str) -> bool:
 
 def recipe_key(run: str) -> str:
     """What two runs of one method must share to count as training seeds of one config: their
-    saved policy config, less the paths that name the run itself (the tokenizer's)."""
+    saved policy config as the method's config class reads it (so a field added since, absent
+    from an older run's file, counts at its default), less the paths that name the run itself
+    (the tokenizer's)."""
+    from agents.methods import get_method  # torch and the models: only when runs are evaluated
+
     def strip(d):
         return {k: strip(v) if isinstance(v, dict) else v for k, v in d.items() if k != "tokenizer_path"}
     try:
-        return json.dumps(strip(json.loads((policy_dir(run) / "config.json").read_text())), sort_keys=True)
-    except (OSError, ValueError):
+        cfg = get_method(run_method(run)).config_class.load(policy_dir(run) / "config.json").to_dict()
+        return json.dumps(strip(cfg), sort_keys=True)
+    except (OSError, ValueError, TypeError):
         return run  # unreadable: a group of its own, and `make_spec` then names the file
 
 

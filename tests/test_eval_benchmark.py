@@ -211,6 +211,14 @@ def test_runs_of_another_config_are_not_pooled_as_seeds(runs, tmp_path):
     groups = {p.spec.label: p.group for p in cc.policy_specs([*map(str, runs), str(other)], ["cotd"])}
     assert groups == {"cotd:seed0": "cotd:seed0 (2 runs)", "cotd:seed1": "cotd:seed0 (2 runs)",
                       "cotd:other": "cotd:other"}
+    # an older run's file lacks a field added since: it counts at its default, so the seeds still pool
+    older = tmp_path / "older"
+    shutil.copytree(runs[1], older)
+    cfg = json.loads((older / "policy" / "config.json").read_text())
+    assert cfg["planner"].pop("draft_from_demonstration") is False
+    (older / "policy" / "config.json").write_text(json.dumps(cfg))
+    groups = {p.spec.label: p.group for p in cc.policy_specs([str(runs[0]), str(older)], ["cotd"])}
+    assert groups == {"cotd:seed0": "cotd (2 runs)", "cotd:older": "cotd (2 runs)"}
 
 
 def test_main_table_rows_are_policies_and_the_best_method_is_bold():
