@@ -149,8 +149,8 @@ def alignment_trained(run: str) -> bool:
     return steps is None or steps.get("align", 0) > 0
 
 
-def recipe_key(run: str) -> str:
-    """What two runs of one method must share to count as training seeds of one config: their
+def recipe_key(run: str, method: str) -> str:
+    """What two runs of `method` must share to count as training seeds of one config: their
     saved policy config as the method's config class reads it (so a field added since, absent
     from an older run's file, counts at its default), less the paths that name the run itself
     (the tokenizer's)."""
@@ -159,7 +159,7 @@ def recipe_key(run: str) -> str:
     def strip(d):
         return {k: strip(v) if isinstance(v, dict) else v for k, v in d.items() if k != "tokenizer_path"}
     try:
-        cfg = get_method(run_method(run)).config_class.load(policy_dir(run) / "config.json").to_dict()
+        cfg = get_method(method).config_class.load(policy_dir(run) / "config.json").to_dict()
         return json.dumps(strip(cfg), sort_keys=True)
     except (OSError, ValueError, TypeError):
         return run  # unreadable: a group of its own, and `make_spec` then names the file
@@ -190,7 +190,8 @@ def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence
             # where one method comes in several configs, each group is named after its first run
             by_recipe: dict[tuple[str, str], list[str]] = {}
             for r in planned:
-                by_recipe.setdefault((run_method(r), recipe_key(r)), []).append(r)
+                method = run_method(r)
+                by_recipe.setdefault((method, recipe_key(r, method)), []).append(r)
             recipes_of = Counter(method for method, _ in by_recipe)
             for (method, _), recipe_runs in by_recipe.items():
                 trained = [make_spec(kind=name, run=r, sampler=sampler, sampling_steps=sampling_steps,
