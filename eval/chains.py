@@ -3,10 +3,13 @@
     python -m eval.chains --policy oracle-subgoal random --low-level oracle --chains 100 --out eval/chains
     python -m eval.chains --run runs/desk --policy oracle-subgoal --chains 1000 --length 5 --workers 2 \\
         --out eval/chains-desk
+    python -m eval.chains --policy oracle-subgoal --low-level oracle --chain "take_out_of_drawer(block_a)" \\
+        --chains 50 --out eval/chains-take-out
 
 The evaluation set is `--chains` episodes from seed `--seed` on (each seed fixes its start state
 and its chain, CALVIN's `get_sequences`, at `--level`; the same seeds give the same chains to
-every policy). Per chain the env is reset once; before every subtask the agent is reset with that
+every policy). `--chain` fixes the chain instead (CALVIN's evaluation of one task: each seed
+samples a start state from which it is possible; its length is the chain's). Per chain the env is reset once; before every subtask the agent is reset with that
 subtask's instruction alone (the env's `prompt_mode="subtask"`: its text and its blocks' images),
 and acts one primitive at a time until the subtask is done, the env fails it (its budget of
 primitives or control steps spent, or impossible from the state the previous one left), or the
@@ -47,12 +50,13 @@ DEFAULT_CHAINS = 1000
 DEFAULT_LENGTH = 5
 
 
-def make_chain_env(level: str, length: int, camera_size: int, prompt_assets: str):
+def make_chain_env(level: str, length: int, camera_size: int, prompt_assets: str, chain: Sequence[str] | None = None):
     import tasks  # noqa: F401  (registers the packs)
     from tasks.oracle import make_task_env
 
     return make_task_env(TASK, level=level, size=length, camera_size=camera_size, obs_mode="none",
-                         sim_backend="physx_cpu", prompt_assets=prompt_assets, prompt_mode="subtask")
+                         sim_backend="physx_cpu", prompt_assets=prompt_assets, prompt_mode="subtask",
+                         chain=None if chain is None else list(chain))
 
 
 def run_chain(env, agent, spec: PolicySpec, level: str, seed: int) -> dict[str, Any]:
@@ -61,7 +65,9 @@ def run_chain(env, agent, spec: PolicySpec, level: str, seed: int) -> dict[str, 
     env.reset(seed=int(seed))
     base = env.unwrapped
     chain = base.chain
+    fixed = base.fixed_chain
     rec: dict[str, Any] = {"policy": spec.label, "level": level, "length": len(chain), "seed": int(seed),
+                           "fixed": None if fixed is None else [str(t) for t in fixed],
                            "chain": [str(t) for t in chain], "completed": 0, "failure": None,
                            "primitives": 0, "seconds": 0.0, "error": None}
     info = base.get_info()
@@ -88,35 +94,41 @@ def run_chain(env, agent, spec: PolicySpec, level: str, seed: int) -> dict[str, 
 
 
 def _chain_job(spec: PolicySpec, setting: tuple, seed: int) -> dict[str, Any]:
-    level, length, camera_size, prompt_assets = setting
+    level, length, camera_size, prompt_assets, fixed = setting
     t0 = time.perf_counter()
     try:
         if WORKER.get("key") != (spec, setting):
             close_worker()
 
             def make_env():
-                return make_chain_env(level, length, camera_size, prompt_assets)
+                return make_chain_env(level, length, camera_size, prompt_assets, fixed)
 
             WORKER.update(key=(spec, setting), env=make_env(), agent=make_agent(spec, make_env))
         return run_chain(WORKER["env"], WORKER["agent"], spec, level, seed)
     except Exception as err:  # recorded, not fatal: the evaluation goes on with a fresh env
         close_worker()
         tb = traceback.format_exc().strip().splitlines()
-        return {"policy": spec.label, "level": level, "length": length, "seed": int(seed), "chain": None,
+        return {"policy": spec.label, "level": level, "length": length, "seed": int(seed),
+                "fixed": None if fixed is None else list(fixed), "chain": None,
                 "completed": 0, "failure": f"error: {type(err).__name__}: {err}", "primitives": None,
                 "seconds": time.perf_counter() - t0, "error": "\n".join(tb[-6:])}
 
 
 def run_chains(spec: PolicySpec, level: str, length: int, seeds: Sequence[int], *, out: Path | None = None,
-               workers: int = 1, camera_size: int | None = None, progress: bool = True) -> list[dict[str, Any]]:
-    """Every chain of `seeds` under `spec`, resuming from `out` (chains.jsonl) if given."""
+               workers: int = 1, camera_size: int | None = None, progress: bool = True,
+               chain: Sequence[str] | None = None) -> list[dict[str, Any]]:
+    """Every chain of `seeds` under `spec` (sampled, or the fixed `chain`: its length is the
+    chain's), resuming from `out` (chains.jsonl) if given."""
     check_seeds(spec, TASK, seeds)
     res, _ = image_spec(spec)
-    setting = (level, int(length), int(camera_size or res or 64), prompt_assets_of(spec))
-    key = (spec.label, level, int(length))
+    fixed = None if chain is None else tuple(str(t) for t in chain)
+    length = len(fixed) if fixed else int(length)
+    setting = (level, length, int(camera_size or res or 64), prompt_assets_of(spec), fixed)
+    key = (spec.label, level, length, None if fixed is None else list(fixed))
     done = {}
     if out is not None:
-        done = {int(r["seed"]): r for r in open_results(out) if (r["policy"], r["level"], r["length"]) == key}
+        done = {int(r["seed"]): r for r in open_results(out)
+                if (r["policy"], r["level"], r["length"], r.get("fixed")) == key}
     records = {s: done[s] for s in seeds if s in done}
     todo = [s for s in seeds if s not in done]
     bar = tqdm(total=len(seeds), initial=len(records), desc=f"{spec.label} {level} length {length}", unit="chain",
@@ -196,6 +208,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     g = p.add_argument_group("chains")
     g.add_argument("--chains", type=int, default=DEFAULT_CHAINS, help=f"chains to evaluate (default {DEFAULT_CHAINS})")
     g.add_argument("--length", type=int, default=DEFAULT_LENGTH, help=f"subtasks per chain (default {DEFAULT_LENGTH})")
+    g.add_argument("--chain", nargs="+", metavar="SUBTASK",
+                   help='a fixed chain instead of sampled ones, e.g. open_drawer "put_in_drawer(block_a)" '
+                        "(its length is the chain's; each seed samples a start state it is possible from)")
     g.add_argument("--level", default="L1", help="train, L1, L2 or L3 (default L1)")
     g.add_argument("--seed", type=int, default=DEFAULT_EVAL_SEED, help=f"first chain seed (default {DEFAULT_EVAL_SEED})")
     g.add_argument("--workers", type=int, default=1)
@@ -211,6 +226,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     level = check_level(args.level)
     if args.chains < 1:
         p.error("--chains must be >= 1")
+    if args.chain:
+        from tasks.desk_instruction_chain.scene import BLOCKS
+        from tasks.desk_instruction_chain.subtasks import Subtask
+
+        args.chain = [str(Subtask.parse(t, BLOCKS)) for t in args.chain]  # unknown names list the valid ones
+        args.length = len(args.chain)
+        cls.check_size(args.length)
     policies = policy_specs(args.run, args.policy, args.low_level, args.sampler, args.sampling_steps,
                             args.subgoal_from)
     seeds = list(range(args.seed, args.seed + args.chains))
@@ -222,9 +244,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     for pol in policies:
         records = run_chains(pol.spec, level, args.length, seeds, out=path, workers=args.workers,
                              camera_size=camera_size_for(pol.spec, policies, args.camera_size),
-                             progress=not args.no_progress)
+                             progress=not args.no_progress, chain=args.chain)
         summaries[pol.label] = summarize_chains(records, args.length)
     (args.out / "summary.json").write_text(json.dumps({"task": TASK, "level": level, "length": args.length,
+                                                        "chain": args.chain,
                                                         "seeds": [seeds[0], seeds[-1]], "policies": summaries},
                                                        indent=1) + "\n")
     print(write_tables(args.out, summaries, args.length, level))

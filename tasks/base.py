@@ -54,7 +54,7 @@ class Episode:
 
     objects: list[ObjectSpec]  # every object to build, with unique names
     roles: dict[str, str]  # object name -> role ("target", "distractor", "container", ...)
-    poses: dict[str, tuple[float, float, float]]  # start (x, y, yaw) of every object
+    poses: dict[str, tuple[float, ...]]  # start (x, y, yaw[, z]) of every object; no z: on the table
     template: str
     words: dict[str, str] = field(default_factory=dict)
     assets: dict[str, AssetSpec] = field(default_factory=dict)
@@ -155,8 +155,8 @@ class LongHorizonTask(TabletopEnv):
             raise RuntimeError("no episode sampled: reset the env")
         self._prompt = None
         for actor in self.scene_objects:
-            x, y, yaw = self.episode.poses[actor.name]
-            self.set_object_pose(actor, (x, y), yaw)
+            x, y, yaw, *z = self.episode.poses[actor.name]
+            self.set_object_pose(actor, (x, y), yaw, *z)
         self.task_state = {}
         self._initialize_task()
 

@@ -54,3 +54,16 @@ def test_bad_input_is_refused_before_running(tmp_path):
         chains.main(["--policy", "random", "--length", "12", "--out", str(tmp_path)])
     with pytest.raises(ValueError, match="valid levels"):
         chains.main(["--policy", "random", "--level", "L7", "--out", str(tmp_path)])
+
+
+def test_a_fixed_chain_is_evaluated_from_start_states_it_is_possible_from(tmp_path):
+    out = tmp_path / "fixed"
+    summaries = chains.main(["--policy", "oracle-subgoal", "--low-level", "oracle", "--chain",
+                             "take_out_of_bowl(block_b)", "--chains", "2", "--out", str(out), "--no-progress"])
+    records = [json.loads(line) for line in (out / "chains.jsonl").read_text().splitlines()]
+    assert [r["chain"] for r in records] == [["take_out_of_bowl(block_b)"]] * 2
+    assert all(r["fixed"] == ["take_out_of_bowl(block_b)"] and r["error"] is None for r in records)
+    assert summaries["oracle-subgoal+oracle"]["avg_len"] == 1.0  # the oracle takes it out both times
+    assert json.loads((out / "summary.json").read_text())["length"] == 1
+    with pytest.raises(ValueError, match="valid subtasks"):
+        chains.main(["--policy", "random", "--chain", "open_box", "--out", str(tmp_path)])

@@ -37,6 +37,7 @@ from tasks.desk_instruction_chain.subtasks import (
     held_out_pair,
     instances,
     sample_chain,
+    sample_start,
 )
 from tasks.oracle import make_task_env, run_oracle
 
@@ -76,6 +77,34 @@ def test_chains_are_possible_step_by_step_from_different_categories_and_reproduc
         assert not any(held_out_pair(a.kind, b.kind) for a, b in zip(chain, chain[1:]))
         l3 = sample_chain(np.random.RandomState(seed), start, 5, "L3")
         assert any(held_out_pair(a.kind, b.kind) for a, b in zip(l3, l3[1:]))
+
+
+def test_start_states_put_blocks_everywhere_and_every_kind_occurs_in_sampled_chains():
+    seen, kinds = set(), set()
+    for seed in range(400):
+        rng = np.random.RandomState(seed)
+        s = sample_start(rng, BLOCKS)
+        places = [p for _, p in s.where]
+        assert places.count("drawer") <= 1 and places.count("bowl") <= 1, s
+        stacks = [p for p in places if p.startswith("on:")]
+        assert len(stacks) == len(set(stacks)), s  # one block on a block
+        for p in stacks:  # a stack stands on a block on the table, two high at most
+            assert s.place(p[3:]) == "table", s
+        assert s.origin == s.where
+        seen.update(p if not p.startswith("on:") else "on" for p in places)
+        kinds.update(t.kind for t in sample_chain(rng, s, 5, "train"))
+    assert seen == {"table", "drawer", "shelf", "bowl", "on"}
+    assert kinds == set(KINDS), f"never sampled: {sorted(set(KINDS) - kinds)}"
+
+
+def test_only_a_block_that_started_on_the_table_is_put_back():
+    s = sample_start(np.random.RandomState(0), BLOCKS)
+    s = DeskState(**{**vars(s), "where": (("block_a", "bowl"), ("block_b", "table"), ("block_c", "table")),
+                     "origin": (("block_a", "bowl"), ("block_b", "table"), ("block_c", "table"))})
+    s = apply(s, Subtask("take_out_of_bowl", "block_a"))
+    s = apply(s, Subtask("push_left", "block_b"))
+    assert "block_a" in s.moved and Subtask("put_back", "block_a") not in instances(s)
+    assert Subtask("put_back", "block_b") in instances(s)
 
 
 def test_effects_and_preconditions_follow_the_desk():
@@ -123,7 +152,12 @@ def achieve(base, t: Subtask):
               "turn_on_light": ("switch", SWITCH_TRAVEL), "turn_off_light": ("switch", 0.0)}
     if t.kind in target:
         joint, q = target[t.kind]
+        inside = [b for b in BLOCKS if base.place_of(b) == "drawer"] if joint == "drawer" else []
+        shift = np.array([desk.qpos()["drawer"] - q, 0.0]) if inside else None
         desk.set_qpos({joint: q})
+        for b in inside:  # what is in the drawer moves with it
+            z = float(base.actor(b).pose.p[0, 2])
+            base.set_object_pose(base.actor(b), base.xy(b) + shift, base.yaw(b), z)
         return
     if t.kind in ("turn_on_led", "turn_off_led"):
         base.task_state["led_on"][:] = t.kind == "turn_on_led"
@@ -150,10 +184,9 @@ def achieve(base, t: Subtask):
         base.set_object_pose(b, (-0.25, -0.2 if xy[1] > 0 else 0.2), yaw)
 
 
-#: Subtasks that need another one first (blocks start on the table), and what each test names.
-SETUP = {"take_out_of_drawer": "put_in_drawer(block_a)", "take_off_shelf": "put_on_shelf(block_a)",
-         "take_out_of_bowl": "put_in_bowl(block_a)", "unstack_block": "stack_block(block_a,block_b)",
-         "put_back": "push_left(block_a)"}
+#: Subtasks that need another one first, and what each test names. The "take ... out" kinds and
+#: unstack start from a sampled start state with the block already there.
+SETUP = {"put_back": "push_left(block_a)"}
 SUBTASKS = {"stack_block": "stack_block(block_a,block_b)"}
 
 
@@ -196,6 +229,19 @@ def test_each_subtask_is_done_only_when_achieved_and_nothing_else_changed(env, k
     done, why = base.subtask_done(t)
     assert not done and other_part in why, f"{text}: the {other_part} moved, yet done ({why})"
     base.desk.set_qpos({other_part: q})
+
+
+def test_the_scene_starts_where_the_start_state_puts_the_blocks(env):
+    base = env.unwrapped
+    off_table = set()
+    for seed in range(12):
+        env.reset(seed=seed, options={"chain": None})
+        places = base.episode.extra["places"]
+        assert dict(base.desk_state().where) == places, f"seed {seed}"
+        base.scene.step()  # and they stay there once the physics runs
+        assert {b: base.place_of(b) for b in BLOCKS} == places, f"seed {seed}"
+        off_table.update(p for p in places.values() if p != "table")
+    assert off_table, "no block started off the table in 12 episodes"
 
 
 def test_a_fixed_chain_is_played_and_a_broken_one_fails_at_its_position(env):

@@ -21,7 +21,7 @@ from cotd_maniskill.prompt import MultimodalPrompt, render_asset
 from cotd_maniskill.tabletop_env import ObjectSpec
 from cotd_maniskill.workspace import WORKSPACE
 from tasks.base import POSITION_TOLERANCE, AssetSpec, Episode, LongHorizonTask, as_bool
-from tasks.desk_instruction_chain.oracle import DeskOracle, free_spot, quarter
+from tasks.desk_instruction_chain.oracle import SHELF_SLOTS, SHELF_X, DeskOracle, free_spot, quarter
 from tasks.desk_instruction_chain.scene import (
     BLOCKS,
     BOWL,
@@ -31,17 +31,20 @@ from tasks.desk_instruction_chain.scene import (
     DRAWER_TRAVEL,
     SHELF,
     SWITCH_TRAVEL,
+    TRAY_FLOOR_Z,
     TRAY_HALF,
     Desk,
 )
 from tasks.desk_instruction_chain.subtasks import (
     CATEGORIES,
     KINDS,
+    PART_FLAGS,
     DeskState,
     Subtask,
     chain_possible,
     check_kind,
     sample_chain,
+    sample_start,
 )
 
 #: Where blocks and the bowl start: the table in front of the desk, out of the open drawer's way
@@ -50,6 +53,11 @@ from tasks.desk_instruction_chain.subtasks import (
 START_REGION = (np.array([-0.265, -0.17]), np.array([-0.185, 0.17]))
 #: The bowl stands in front of the door's cabinet, so that the row of blocks has room to move along.
 BOWL_REGION = (np.array([-0.09, -0.21]), np.array([-0.075, -0.19]))
+#: Start states tried for a sampled chain, and for a fixed chain (blocks off the table make some
+#: chains impossible from a start).
+START_TRIES, FIXED_CHAIN_START_TRIES = 20, 2000
+#: A block off the table starts this far above its support.
+START_GAP = 0.001
 #: Joint readings that count as open / closed (metres of travel).
 OPEN_AT, CLOSED_AT = 0.08, 0.02
 #: A block turned by a `rotate_*` subtask: at least this much, in the asked direction, and
@@ -95,8 +103,9 @@ class DeskInstructionChainEnv(LongHorizonTask):
 
     **Randomizations:**
     - the drawer open or closed, the door left or right, the LED and the light on or off
-    - the blocks' positions in a row in front of the desk and their yaws, the bowl's position in
-      front of the door's cabinet
+    - where each block starts: on the table (their positions in a row in front of the desk and
+      their yaws) or, a third of them, in the drawer, on the shelf, in the bowl or on another
+      block (`subtasks.sample_start`); the bowl's position in front of the door's cabinet
     - the blocks' textures (the level's dragged textures), the bowl's (base textures), the
       furniture's colours (L2: schemes never seen in training)
     - the chain, from the start state (L3: it contains an ordered pair of subtask kinds that
@@ -165,27 +174,29 @@ class DeskInstructionChainEnv(LongHorizonTask):
         textures = [str(t) for t in rng.choice(list(part.textures("dragged")), size=len(BLOCKS), replace=False)]
         objects = [ObjectSpec("block", t, name=b) for b, t in zip(BLOCKS, textures)]
         objects.append(ObjectSpec("bowl", str(rng.choice(list(part.textures("base")))), name=BOWL))
-        bowl_xy = rng.uniform(*BOWL_REGION)
-        placed = [(bowl_xy, ALL_SHAPES["bowl"].radius)]
-        poses = {BOWL: (float(bowl_xy[0]), float(bowl_xy[1]), 0.0)}
-        for b in BLOCKS:
-            xy = free_spot(rng, START_REGION, placed, ALL_SHAPES["block"].radius)
-            placed.append((xy, ALL_SHAPES["block"].radius))
-            poses[b] = (float(xy[0]), float(xy[1]), float(rng.uniform(-np.pi / 4, np.pi / 4)))
-        flags = {k: bool(rng.randint(2)) for k in ("drawer_open", "door_left", "led_on", "light_on")}
-        start = DeskState(**flags, where=tuple((b, "table") for b in BLOCKS))
+        start = sample_start(rng, BLOCKS)
         if self.fixed_chain is None:
-            chain = sample_chain(rng, start, self.chain_length, self.level)
+            # a start state the library can chain from this far (blocks off the table narrow it)
+            for attempt in range(START_TRIES):
+                try:
+                    chain = sample_chain(rng, start, self.chain_length, self.level)
+                    break
+                except ValueError:
+                    if attempt == START_TRIES - 1:
+                        raise
+                    start = sample_start(rng, BLOCKS)
         else:  # a start state from which the given chain is possible
             chain = self.fixed_chain
-            for _ in range(64):
+            for _ in range(FIXED_CHAIN_START_TRIES):
                 if chain_possible(start, chain):
                     break
-                flags = {k: bool(rng.randint(2)) for k in flags}
-                start = DeskState(**flags, where=start.where)
+                start = sample_start(rng, BLOCKS)
             else:
-                raise ValueError(f"the chain {[str(t) for t in chain]} is not possible from any start state "
-                                 f"(blocks start on the table; see tasks.desk_instruction_chain.subtasks)")
+                raise ValueError(f"the chain {[str(t) for t in chain]} is not possible from any of "
+                                 f"{FIXED_CHAIN_START_TRIES} sampled start states "
+                                 f"(see tasks.desk_instruction_chain.subtasks)")
+        poses = self._start_poses(rng, start)
+        flags = {k: getattr(start, k) for k in PART_FLAGS}
         schemes = FURNITURE_SCHEMES["unseen" if self.level == "L2" else "seen"]
         scheme = schemes[rng.randint(len(schemes))]
         centre = tuple(float(v) for v in WORKSPACE.center)
@@ -196,7 +207,43 @@ class DeskInstructionChainEnv(LongHorizonTask):
                        assets={b: AssetSpec("object", {b: (*centre, 0.0)}) for b in named},
                        horizon=len(chain),
                        extra={"chain": [[t.kind, t.block, t.other] for t in chain], "start": flags,
+                              "places": dict(start.where),
                               "furniture": dict(zip(("furniture", "drawer", "door", "handle", "button"), scheme))})
+
+    @staticmethod
+    def _start_poses(rng: np.random.RandomState, start: DeskState) -> dict[str, tuple[float, ...]]:
+        """(x, y, yaw[, z]) of the bowl and the blocks where `start` puts them: the bowl in front
+        of the door's cabinet, blocks on the table in a row in front of the desk, in the tray
+        (squared to it, where the oracle puts them), on a shelf slot, in the bowl, or on their
+        block (turned with it)."""
+        bowl_xy = rng.uniform(*BOWL_REGION)
+        placed = [(bowl_xy, ALL_SHAPES["bowl"].radius)]
+        poses = {BOWL: (float(bowl_xy[0]), float(bowl_xy[1]), 0.0)}
+        block = ALL_SHAPES["block"]
+        for b in BLOCKS:
+            if start.place(b) == "table":
+                xy = free_spot(rng, START_REGION, placed, block.radius)
+                placed.append((xy, block.radius))
+                poses[b] = (float(xy[0]), float(xy[1]), float(rng.uniform(-np.pi / 4, np.pi / 4)))
+        shelf_slots = list(SHELF_SLOTS)
+        for b in BLOCKS:
+            place = start.place(b)
+            if place == "drawer":
+                xy = DRAWER_CENTRE - np.array([DRAWER_TRAVEL if start.drawer_open else 0.0, 0.0])
+                pose = (*xy, rng.uniform(-0.1, 0.1), TRAY_FLOOR_Z + block.rest_z())
+            elif place == "shelf":
+                y = shelf_slots.pop(rng.randint(len(shelf_slots)))
+                pose = (SHELF_X, y, rng.uniform(-np.pi / 4, np.pi / 4), SHELF["z"][1] + block.rest_z())
+            elif place == "bowl":
+                pose = (*bowl_xy, rng.uniform(-np.pi / 4, np.pi / 4), block.place_z(container=ALL_SHAPES["bowl"]))
+            elif place.startswith("on:"):
+                x, y, yaw = poses[place[3:]]
+                pose = (x, y, yaw + rng.uniform(-0.05, 0.05), 3 * block.rest_z())
+            else:
+                continue
+            # a millimetre above its support: the first steps settle it
+            poses[b] = tuple(float(v) for v in pose[:3]) + (float(pose[3]) + START_GAP,)
+        return poses
 
     def _load_scene(self, options: dict):
         super()._load_scene(options)
@@ -316,6 +363,12 @@ class DeskInstructionChainEnv(LongHorizonTask):
             return "table"
         return "elsewhere"
 
+    @property
+    def start_places(self) -> tuple[tuple[str, str], ...]:
+        """Where each block started (episodes recorded before start states varied: the table)."""
+        places = self.episode.extra.get("places", {})
+        return tuple((b, places.get(b, "table")) for b in BLOCKS)
+
     def desk_state(self, snap: "Snapshot | None" = None) -> DeskState:
         """The symbolic state of the scene (as the chain sampler reasons with it)."""
         snap = snap or self.read()
@@ -325,7 +378,8 @@ class DeskInstructionChainEnv(LongHorizonTask):
                           if np.linalg.norm(snap.xyz[b][:2] - start[i, :2]) > POSITION_TOLERANCE)
         return DeskState(drawer_open=parts["drawer"] == "open", door_left=parts["door"] == "left",
                          led_on=parts["led"] == "on", light_on=parts["light"] == "on",
-                         where=tuple((b, self.place_of(b, snap)) for b in BLOCKS), moved=moved)
+                         where=tuple((b, self.place_of(b, snap)) for b in BLOCKS), moved=moved,
+                         origin=self.start_places)
 
     # ------------------------------------------------------------------ subtasks
     @property
@@ -373,7 +427,8 @@ class DeskInstructionChainEnv(LongHorizonTask):
         return DeskState(drawer_open=parts["drawer"] == "open", door_left=parts["door"] == "left",
                          led_on=parts["led"] == "on", light_on=parts["light"] == "on",
                          where=tuple((b, PLACE_CODES[int(c)]) for b, c in zip(BLOCKS, st["subtask_places"][0].tolist())),
-                         moved=frozenset(b for b, m in zip(BLOCKS, st["subtask_moved"][0].tolist()) if m))
+                         moved=frozenset(b for b, m in zip(BLOCKS, st["subtask_moved"][0].tolist()) if m),
+                         origin=self.start_places)
 
     def on_primitive(self, result) -> None:
         """Called by the primitive wrapper after each primitive: a subtask not done within its

@@ -2,12 +2,15 @@
 
 A `DeskState` says what CALVIN's task checker and sequence sampler reason with: the drawer
 open or closed, the door left or right, the LED and the light on or off, where every block is
-(on the table, in the drawer, on the shelf, in the bowl, on another block) and which blocks
-have left their start pose. Each subtask kind has a category, an instruction, a precondition
+(on the table, in the drawer, on the shelf, in the bowl, on another block), where it started
+and which blocks have left their start pose. Each subtask kind has a category, an instruction, a precondition
 and an effect on that state; the env checks its success on the simulated scene
 (`tasks.desk_instruction_chain.env`), and its oracle plans it (`.oracle`).
 
-`sample_chain` follows CALVIN's `get_sequences`: from a start state, each next subtask is drawn
+`sample_start` draws a start state as CALVIN's start states are: the parts in either state and
+some blocks off the table (in the drawer, on the shelf, in the bowl, on another block), so that
+every kind can occur, "take ... out" ones included. `sample_chain` follows CALVIN's
+`get_sequences`: from a start state, each next subtask is drawn
 among those whose precondition holds in the state the previous one leaves, the subtasks of one
 chain from different categories. Level L3 (novel combinations) asks for chains that contain an
 ordered pair of subtask kinds no other level's chain contains (`held_out_pair`).
@@ -34,9 +37,13 @@ class DeskState:
     light_on: bool
     where: tuple[tuple[str, str], ...]  # (block, place), sorted by block
     moved: frozenset = frozenset()  # blocks that left their start pose
+    origin: tuple[tuple[str, str], ...] = ()  # (block, place) at the episode's start; absent: the table
 
     def place(self, block: str) -> str:
         return dict(self.where)[block]
+
+    def origin_of(self, block: str) -> str:
+        return dict(self.origin).get(block, "table")
 
     def blocks(self) -> list[str]:
         return [b for b, _ in self.where]
@@ -141,11 +148,35 @@ _kind("push_left", "push", "move {block} to the left", 1, lambda s, b, o: s.free
       lambda s, b, o: s.with_place(b, "table"))
 _kind("push_right", "push", "move {block} to the right", 1, lambda s, b, o: s.free_on_table(b),
       lambda s, b, o: s.with_place(b, "table"))
+# back to a start pose on the table (a start in the drawer, on the shelf, in the bowl or on a block
+# is undone by the "take" kinds' opposites instead)
 _kind("put_back", "restore", "put {block} back where it was", 1,
-      lambda s, b, o: b in s.moved and not s.covered(b) and (s.place(b) != "drawer" or s.drawer_open),
-      lambda s, b, o: replace(s.with_place(b, "table"), moved=s.moved - {b}))  # blocks start on the table
+      lambda s, b, o: b in s.moved and s.origin_of(b) == "table" and not s.covered(b)
+      and (s.place(b) != "drawer" or s.drawer_open),
+      lambda s, b, o: replace(s.with_place(b, "table"), moved=s.moved - {b}))
 
 CATEGORIES = tuple(dict.fromkeys(k.category for k in KINDS.values()))
+#: The parts' flags of a `DeskState`, in the order `sample_start` draws them.
+PART_FLAGS = ("drawer_open", "door_left", "led_on", "light_on")
+#: The share of blocks that start off the table.
+AWAY_SHARE = 1 / 3
+
+
+def sample_start(rng: np.random.RandomState, blocks: tuple[str, ...]) -> DeskState:
+    """A start state: each part in either state, each block on the table or (with probability
+    `AWAY_SHARE`) in the drawer or the bowl (one block each), on the shelf, or on a block that
+    stays on the table (stacks of two)."""
+    flags = {k: bool(rng.randint(2)) for k in PART_FLAGS}
+    where = {b: "table" for b in blocks}
+    for b in blocks:
+        covered = any(p == f"on:{b}" for p in where.values())
+        if covered or rng.uniform() >= AWAY_SHARE:
+            continue
+        options = [p for p in ("drawer", "bowl") if p not in where.values()] + ["shelf"]
+        options += [f"on:{o}" for o in blocks if o != b and where[o] == "table" and f"on:{o}" not in where.values()]
+        where[b] = options[rng.randint(len(options))]
+    placed = tuple((b, where[b]) for b in blocks)
+    return DeskState(**flags, where=placed, origin=placed)
 
 
 def check_kind(name: str) -> SubtaskKind:
