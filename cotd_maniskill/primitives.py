@@ -42,6 +42,7 @@ PUSH_HEIGHT = 0.005  # tool tip height while pushing
 PUSH_SLOWDOWN = 3  # the stroke runs this many times slower than free motion
 GRASP_YAW_OFFSETS = (0.0, np.pi / 2, np.pi / 4, -np.pi / 4)
 TRANSIT_FLOOR = 0.09  # moves between transit poses may leave the straight line but stay above this
+VIA_RISE = 0.12  # a transit with no direct plan rises this much above its higher end first
 
 
 class Failure(str, enum.Enum):
@@ -152,13 +153,15 @@ class MotionPlanner:
         self.planner.pinocchio_model.compute_forward_kinematics(q)
         return np.asarray(self.planner.pinocchio_model.get_link_pose(self.ee_index))[:3]
 
-    def plan(self, pose: np.ndarray, slowdown: int = 1, min_height: float | None = None):
-        """Joint positions, one per control step, that take the TCP to `pose`; None if no plan.
+    def plan(self, pose: np.ndarray, slowdown: int = 1, min_height: float | None = None,
+             start_qpos: np.ndarray | None = None):
+        """Joint positions, one per control step, that take the TCP to `pose` from the arm's
+        pose now (or `start_qpos`); None if no plan.
 
         A screw motion (straight line in SE(3)) first; else the same straight line through
         chained IK solutions, or, if `min_height` is given (moves between transit poses), a
         straight line in joint space along which the TCP stays above that height."""
-        start = self.qpos()
+        start = self.qpos() if start_qpos is None else np.asarray(start_qpos, dtype=np.float64)
         dt = self.base_env.control_timestep / slowdown
         try:
             result = self.planner.plan_screw(pose, start, time_step=dt, wrt_world=True)
@@ -288,11 +291,25 @@ class PrimitiveExecutor:
             self._step(q)
 
     def _move(self, pose: np.ndarray, what: str, transit: bool = False, slowdown: int = 1):
-        """Move the TCP to `pose`: in a straight line, or anyhow above TRANSIT_FLOOR if `transit`."""
+        """Move the TCP to `pose`: in a straight line, or anyhow above TRANSIT_FLOOR if `transit`
+        (by way of a higher pose where the direct move has no plan)."""
         path = self.motion.plan(pose, slowdown=slowdown, min_height=TRANSIT_FLOOR if transit else None)
+        if path is None and transit:
+            return self._move_by_way_of_above(pose, what)
         if path is None:
             raise PrimitiveFailed(Failure.PLANNING_FAILED, f"no motion plan to {what}")
         self._follow(path)
+
+    def _move_by_way_of_above(self, pose: np.ndarray, what: str):
+        """A transit whose screw and joint line both fail (a wrist turning far, a joint line
+        dipping below the floor): straight up `VIA_RISE`, across at that height, then down."""
+        here = self.base_env.agent.tcp.pose.raw_pose[0].cpu().numpy().astype(np.float64)
+        high = max(float(here[2]), float(pose[2])) + VIA_RISE
+        for via in (np.concatenate([here[:2], [high], here[3:]]), np.concatenate([pose[:2], [high], pose[3:]]), pose):
+            path = self.motion.plan(via, min_height=TRANSIT_FLOOR)
+            if path is None:
+                raise PrimitiveFailed(Failure.PLANNING_FAILED, f"no motion plan to {what}, nor by way of z {high:.2f} m")
+            self._follow(path)
 
     def _set_gripper(self, value: float, steps: int = 6):
         self.gripper = value
@@ -486,8 +503,19 @@ class PrimitiveExecutor:
         dq = float(np.clip(np.dot(xy1 - handle.xy, handle.axis), -handle.q, handle.travel - handle.q))
         start, end, z = handle.xy, handle.xy + dq * handle.axis, handle.grasp_z
         transit_z = max(TRANSIT_HEIGHT, z + 0.06)
-        yaw = self._handle_yaw(handle, (0.0, np.pi), lambda a: [((*start, transit_z), a), ((*start, z), a),
-                                                                 ((*end, z), a), ((*end, transit_z), a)],
+
+        def stroke_planned(turn: float) -> bool:
+            # the stroke from the knob, planned ahead: once the knob is held no other yaw is tried
+            a, q = wrap_angle(handle.closing_yaw + turn), self.motion.qpos()
+            for xyz in ((*start, transit_z), (*start, z)):
+                q = self.motion.ik(top_down_pose(xyz, a), q)
+                if q is None:
+                    return False
+            return self.motion.plan(top_down_pose((*end, z), a), slowdown=PUSH_SLOWDOWN, start_qpos=q) is not None
+
+        turns = [t for t in (0.0, np.pi) if stroke_planned(t)] or [0.0, np.pi]
+        yaw = self._handle_yaw(handle, turns, lambda a: [((*start, transit_z), a), ((*start, z), a),
+                                                         ((*end, z), a), ((*end, transit_z), a)],
                                f"along the {handle.joint}'s stroke")
         self._set_gripper(GRIPPER_OPEN, steps=0)
         self._move(top_down_pose((*start, transit_z), yaw), f"above the {handle.joint}'s knob", transit=True)

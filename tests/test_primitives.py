@@ -14,7 +14,8 @@ from transforms3d.quaternions import quat2mat
 from cotd_maniskill.assets.shapes import ALL_SHAPES, CONTAINERS, SHAPES
 from cotd_maniskill.bench import random_target
 from cotd_maniskill.primitives import object_xy, object_yaw, primitive_action as action, push_stroke
-from cotd_maniskill.primitives import Failure, PrimitiveActionWrapper, PrimitiveExecutor, PrimitiveFailed, wrap_angle
+from cotd_maniskill.primitives import VIA_RISE, Failure, MotionPlanner, PrimitiveActionWrapper, PrimitiveExecutor
+from cotd_maniskill.primitives import PrimitiveFailed, wrap_angle
 from cotd_maniskill.tabletop_env import ObjectSpec
 from cotd_maniskill.workspace import WORKSPACE
 
@@ -190,6 +191,28 @@ def _closing_yaw(pose: np.ndarray) -> float:
     """The yaw of the fingers' closing axis of a top-down TCP pose [x, y, z, qw, qx, qy, qz]."""
     axis = quat2mat(pose[3:7])[:, 1]
     return float(np.arctan2(axis[1], axis[0]))
+
+
+def test_a_transit_with_no_direct_plan_goes_by_way_of_a_higher_pose(block_env, monkeypatch):
+    block_env.reset(seed=5)
+    block = block_env.unwrapped.scene_objects[0]
+    xy0, yaw0 = object_xy(block), object_yaw(block)
+    target = xy0 + np.array([0.0, 0.08 if xy0[1] < 0 else -0.08])
+    real, planned, refused = MotionPlanner.plan, [], []
+
+    def plan(self, pose, slowdown=1, min_height=None):
+        planned.append(np.asarray(pose, float).copy())
+        if min_height is not None and not refused and np.linalg.norm(pose[:2] - target) < 0.03:
+            refused.append(pose)  # the direct transit to above the place pose: no plan
+            return None
+        return real(self, pose, slowdown, min_height)
+
+    monkeypatch.setattr(MotionPlanner, "plan", plan)
+    _, _, _, _, info = block_env.step(action(xy0, yaw0, target, yaw0))
+    assert refused and info["primitive"]["executed"], info["primitive"]
+    high = [p for p in planned if p[2] >= refused[0][2] + VIA_RISE - 1e-6]
+    assert len(high) == 2  # straight up, then across at that height, then down
+    assert np.linalg.norm(object_xy(block) - target) < 0.01
 
 
 def test_pick_place_without_any_way_down_is_a_planning_failure(block_env, monkeypatch):

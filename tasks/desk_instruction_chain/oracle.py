@@ -7,7 +7,8 @@ another block (turned to match it), to a free spot on the table, turned in place
 back to its start pose. Grasps in the drawer close across the tray (along y), where the fingers
 have room between its walls. The motion plans do not see the scene, so of a block's two grasps
 the oracle takes the one whose hand (wide along the fingers' closing axis) points least at
-tall things near the pick and the place: stacks, the bowl, the desk's front.
+tall things near the pick or the place, whichever end is worse: stacks, the bowl, the desk's
+front and its sliding door.
 """
 
 from __future__ import annotations
@@ -18,7 +19,17 @@ import numpy as np
 
 from cotd_maniskill.assets.shapes import ALL_SHAPES
 from cotd_maniskill.primitives import primitive_action
-from tasks.desk_instruction_chain.scene import BLOCKS, BOWL, CABINET, DOOR_TRAVEL, DRAWER_TRAVEL, SHELF, SWITCH_TRAVEL
+from tasks.desk_instruction_chain.scene import (
+    BLOCKS,
+    BOWL,
+    CABINET,
+    DOOR_HALF,
+    DOOR_RIGHT_Y,
+    DOOR_TRAVEL,
+    DRAWER_TRAVEL,
+    SHELF,
+    SWITCH_TRAVEL,
+)
 
 if TYPE_CHECKING:  # pragma: no cover
     from tasks.desk_instruction_chain.env import DeskInstructionChainEnv
@@ -120,13 +131,17 @@ class DeskOracle:
 
     def _tall_things(self, block: str, xy: np.ndarray) -> list[np.ndarray]:
         """Where tall things stand that a hand holding `block` at xy must keep clear of: the
-        stacks of other blocks, the bowl (unless xy is in it) and the desk's front."""
+        stacks of other blocks, the bowl (unless xy is in it), the desk's front and the nearest
+        point of the sliding door (on the cabinet, a hand's height above the table)."""
         env = self.env
         out = [env.xy(b) for b in self._stacked(block) if env.place_of(b).startswith("on:")]
         if np.linalg.norm(xy - env.xy(BOWL)) > ALL_SHAPES["bowl"].radius:
             out.append(env.xy(BOWL))
         if xy[0] < DESK_FRONT_X:
             out.append(np.array([DESK_FRONT_X, xy[1]]))
+            door_y = DOOR_RIGHT_Y + env.desk.qpos()["door"]
+            centre = np.array([(CABINET["x"][0] + CABINET["x"][1]) / 2, door_y])
+            out.append(np.clip(xy, centre - DOOR_HALF[:2], centre + DOOR_HALF[:2]))
         return out
 
     def _hand_cost(self, block: str, xy: np.ndarray, closing: float) -> float:
@@ -145,7 +160,7 @@ class DeskOracle:
                     place_closing: float | None = None) -> dict:
         """pick_place moving `block` to xy1 and turning it by `turn`. Of the block's two grasps
         (a quarter turn apart, its symmetry), the one whose hand keeps clearest of tall things
-        at both ends (the smaller turn in the hand where that does not tell). `pick_closing` /
+        at its worse end (the smaller turn in the hand where that does not tell). `pick_closing` /
         `place_closing` fix the fingers' closing axis (mod pi) at one end; a fixed place axis
         replaces `turn` (the block stays square to it: the drawer's tray)."""
         env = self.env
@@ -156,7 +171,8 @@ class DeskOracle:
         options = []
         for pick in picks:
             place = pick + (_half_turn(place_closing - pick) if place_closing is not None else turn)
-            options.append((self._hand_cost(block, xy0, pick) + self._hand_cost(block, xy1, place), pick, place))
+            # a knock happens at one end: the worse end decides
+            options.append((max(self._hand_cost(block, xy0, pick), self._hand_cost(block, xy1, place)), pick, place))
         # the reach to the centimetre, then the smaller turn in the hand (a turn past 45 degrees
         # looks like a small one the other way: demos keep them for where the reach needs them),
         # then the block's own yaw
