@@ -45,6 +45,9 @@ TABLE_REGION = (np.array([-0.265, -0.18]), np.array([-0.185, 0.18]))
 #: The turn of a `rotate_*` subtask, and the move of a `push_*`.
 TURN = np.deg2rad(30.0)
 PUSH = 0.09
+#: How far across (x) a move left / right may shift the block to find free table: the check
+#: allows 4 cm, and a place lands within about a centimetre.
+PUSH_DRIFT = 0.025
 #: Free room kept between a placed block's centre and any other object's outline.
 ROOM = 0.012
 #: More room around tall things (the bowl, a stack of two blocks): the Panda hand reaches ~10 cm
@@ -115,16 +118,21 @@ class DeskOracle:
 
     def _occupied(self, skip: str) -> list[tuple[np.ndarray, float]]:
         """Discs of everything on the table (blocks, the bowl; tall ones with `TALL_ROOM` more),
-        and of the start poses of the blocks a later subtask puts back (kept free for them)."""
+        and of what later subtasks need free: the start poses of the blocks they put back, the
+        plain move of the blocks they move left or right."""
         env = self.env
         out = [(env.xy(BOWL), ALL_SHAPES["bowl"].radius + TALL_ROOM)]
         start = env.blocks_xyz("start")
         r = ALL_SHAPES["block"].radius
         stacked = self._stacked(skip)
-        put_back = {t.block for t in env.chain[env.position + 1:] if t.kind == "put_back"}
+        later = env.chain[env.position + 1:]
+        put_back = {t.block for t in later if t.kind == "put_back"}
+        pushed = {t.block: 1 if t.kind == "push_left" else -1 for t in later if t.kind in ("push_left", "push_right")}
         for i, b in enumerate(BLOCKS):
             if b != skip:
                 out.append((env.xy(b), r + (TALL_ROOM if b in stacked else 0.0)))
+                if b in pushed:
+                    out.append((env.xy(b) + np.array([0.0, pushed[b] * PUSH]), r))
             if b in put_back:
                 out.append((start[i, :2], r))
         return out
@@ -141,7 +149,9 @@ class DeskOracle:
             out.append(np.array([DESK_FRONT_X, xy[1]]))
             door_y = DOOR_RIGHT_Y + env.desk.qpos()["door"]
             centre = np.array([(CABINET["x"][0] + CABINET["x"][1]) / 2, door_y])
-            out.append(np.clip(xy, centre - DOOR_HALF[:2], centre + DOOR_HALF[:2]))
+            door = np.clip(xy, centre - DOOR_HALF[:2], centre + DOOR_HALF[:2])
+            if np.linalg.norm(door - out[-1]) > 0.01:  # not where the front already counts
+                out.append(door)
         return out
 
     def _hand_cost(self, block: str, xy: np.ndarray, closing: float) -> float:
@@ -158,9 +168,10 @@ class DeskOracle:
 
     def _pick_place(self, block: str, xy1, turn: float = 0.0, pick_closing: float | None = None,
                     place_closing: float | None = None) -> dict:
-        """pick_place moving `block` to xy1 and turning it by `turn`. Of the block's two grasps
-        (a quarter turn apart, its symmetry), the one whose hand keeps clearest of tall things
-        at its worse end (the smaller turn in the hand where that does not tell). `pick_closing` /
+        """pick_place moving `block` to xy1 and turning it by `turn` (modulo its quarter-turn
+        symmetry). Of the block's two grasps at the pick (a quarter turn apart) and the two at
+        the place, the pair whose hand keeps clearest of tall things at its worse end (the
+        smaller turn in the hand where that does not tell). `pick_closing` /
         `place_closing` fix the fingers' closing axis (mod pi) at one end; a fixed place axis
         replaces `turn` (the block stays square to it: the drawer's tray)."""
         env = self.env
@@ -168,15 +179,19 @@ class DeskOracle:
         picks = [yaw, yaw + np.pi / 2]
         if pick_closing is not None:
             picks = [min(picks, key=lambda a: abs(_half_turn(a - pick_closing)))]
+        # the place's closing axis: fixed, or the asked turn, or a quarter more (the block looks
+        # the same, and the hand at the place can then face away from what the pick's faced)
+        extras = (0.0,) if place_closing is not None else (0.0, np.pi / 2)
         options = []
         for pick in picks:
-            place = pick + (_half_turn(place_closing - pick) if place_closing is not None else turn)
-            # a knock happens at one end: the worse end decides
-            options.append((max(self._hand_cost(block, xy0, pick), self._hand_cost(block, xy1, place)), pick, place))
-        # the reach to the centimetre, then the smaller turn in the hand (a turn past 45 degrees
-        # looks like a small one the other way: demos keep them for where the reach needs them),
-        # then the block's own yaw
-        _, pick, place = min(options, key=lambda o: (round(o[0], 2), round(abs(o[2] - o[1]), 4)))
+            for extra in extras:
+                place = pick + (_half_turn(place_closing - pick) if place_closing is not None else turn + extra)
+                ends = (self._hand_cost(block, xy0, pick), self._hand_cost(block, xy1, place))
+                options.append((max(ends), sum(ends), pick, place))
+        # a knock happens at one end: the worse end's reach to the centimetre decides, then both
+        # ends', then the smaller turn in the hand (a turn past 45 degrees looks like a small one
+        # the other way: demos keep them for where the reach needs them), then the block's own yaw
+        *_, pick, place = min(options, key=lambda o: (round(o[0], 2), round(o[1], 2), round(abs(o[3] - o[2]), 4)))
         return primitive_action(xy0, pick, xy1, place)
 
     # ------------------------------------------------------------------ the subtasks
@@ -255,7 +270,7 @@ class DeskOracle:
         r = ALL_SHAPES["block"].radius
         plain = xy + np.array([0.0, sign * PUSH])
         candidates = [xy + np.array([dx, sign * dy]) for dy in np.arange(0.075, 0.30, 0.005)
-                      for dx in np.arange(-0.035, 0.0351, 0.005)]
+                      for dx in np.arange(-PUSH_DRIFT, PUSH_DRIFT + 1e-4, 0.005)]
         free = [c for c in candidates
                 if env.workspace.contains(c, margin=r + 0.005) and TABLE_REGION[0][0] <= c[0] <= TABLE_REGION[1][0]
                 and all(np.linalg.norm(c - q) >= rr + r + ROOM for q, rr in occupied)]
