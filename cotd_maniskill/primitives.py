@@ -505,7 +505,8 @@ class PrimitiveExecutor:
         transit_z = max(TRANSIT_HEIGHT, z + 0.06)
 
         def stroke_planned(turn: float) -> bool:
-            # the stroke from the knob, planned ahead: once the knob is held no other yaw is tried
+            # the stroke from the knob, planned ahead from IK solutions (the arm may reach the
+            # knob in another configuration: the held knob's stroke is planned again below)
             a, q = wrap_angle(handle.closing_yaw + turn), self.motion.qpos()
             for xyz in ((*start, transit_z), (*start, z)):
                 q = self.motion.ik(top_down_pose(xyz, a), q)
@@ -514,14 +515,23 @@ class PrimitiveExecutor:
             return self.motion.plan(top_down_pose((*end, z), a), slowdown=PUSH_SLOWDOWN, start_qpos=q) is not None
 
         turns = [t for t in (0.0, np.pi) if stroke_planned(t)] or [0.0, np.pi]
-        yaw = self._handle_yaw(handle, turns, lambda a: [((*start, transit_z), a), ((*start, z), a),
-                                                         ((*end, z), a), ((*end, transit_z), a)],
-                               f"along the {handle.joint}'s stroke")
-        self._set_gripper(GRIPPER_OPEN, steps=0)
-        self._move(top_down_pose((*start, transit_z), yaw), f"above the {handle.joint}'s knob", transit=True)
-        self._move(top_down_pose((*start, z), yaw), f"the {handle.joint}'s knob")
-        self._set_gripper(GRIPPER_CLOSED)
-        self._move(top_down_pose((*end, z), yaw), f"the {handle.joint}'s stroke", slowdown=PUSH_SLOWDOWN)
+        first = self._handle_yaw(handle, turns, lambda a: [((*start, transit_z), a), ((*start, z), a),
+                                                           ((*end, z), a), ((*end, transit_z), a)],
+                                 f"along the {handle.joint}'s stroke")
+        other = wrap_angle(first + np.pi)
+        for yaw in (first, other):
+            self._set_gripper(GRIPPER_OPEN, steps=0)
+            self._move(top_down_pose((*start, transit_z), yaw), f"above the {handle.joint}'s knob", transit=True)
+            self._move(top_down_pose((*start, z), yaw), f"the {handle.joint}'s knob")
+            self._set_gripper(GRIPPER_CLOSED)
+            try:
+                self._move(top_down_pose((*end, z), yaw), f"the {handle.joint}'s stroke", slowdown=PUSH_SLOWDOWN)
+                break
+            except PrimitiveFailed:  # nothing moved yet: let go and take the knob the other way
+                self._set_gripper(GRIPPER_OPEN)
+                self._move(top_down_pose((*start, transit_z), yaw), "retreat")
+                if yaw == other:
+                    raise
         self._set_gripper(GRIPPER_OPEN)
         self._move(top_down_pose((*end, transit_z), yaw), "retreat")
         return PrimitiveResult(executed=True, picked=handle.joint, extra={"joint_change": dq})

@@ -313,3 +313,23 @@ def test_the_oracle_stops_and_says_why_when_one_primitive_cannot_do_it(env):
     base = env.unwrapped
     base.set_object_pose(base.actor("block_a"), (-0.2, -0.265), 0.0)  # at the workspace's right edge
     assert base.oracle_action() is None and "no free table to move block_a right" in base.oracle.stopped
+
+
+def test_a_slide_whose_stroke_has_no_plan_takes_the_knob_the_other_way(env, monkeypatch):
+    from cotd_maniskill.primitives import Failure, PrimitiveExecutor, PrimitiveFailed
+
+    env.reset(seed=4, options={"chain": ["move_door_left"]})
+    base = env.unwrapped
+    real, strokes = PrimitiveExecutor._move, []
+
+    def move(self, pose, what, *args, **kwargs):
+        if what == "the door's stroke":
+            strokes.append(np.asarray(pose, float).copy())
+            if len(strokes) == 1:  # the first grasp of the knob: its stroke has no plan
+                raise PrimitiveFailed(Failure.PLANNING_FAILED, f"no motion plan to {what}")
+        return real(self, pose, what, *args, **kwargs)
+
+    monkeypatch.setattr(PrimitiveExecutor, "_move", move)
+    _, _, _, _, info = env.step(base.oracle_action())
+    assert info["primitive"]["executed"] and bool(info["success"][0]), info["primitive"]
+    assert len(strokes) == 2 and not np.allclose(strokes[0][3:], strokes[1][3:])  # the other yaw
