@@ -8,9 +8,13 @@ seeds and so do not depend on one another's order.
 
 from __future__ import annotations
 
+import shutil
+from pathlib import Path
+
 import gymnasium as gym
 import pytest
 import torch
+from filelock import FileLock
 
 import cotd_maniskill.tabletop_env  # noqa: F401  (registers CotdTabletop-v1)
 from cotd_maniskill.primitives import PrimitiveActionWrapper
@@ -40,14 +44,42 @@ def make_tabletop():
 
 
 @pytest.fixture(scope="session")
-def sweep_demos(tmp_path_factory):
-    """Three SweepWithoutExceeding train-level demonstrations at 32 px, made once per test session
+def made_once(tmp_path_factory, worker_id):
+    """`made_once(name, make)`: the directory `make(path)` fills, made once per test run and
+    shared by its xdist worker processes (the first to ask makes it, the others wait for it)."""
+    root = tmp_path_factory.getbasetemp()
+    shared = root if worker_id == "master" else root.parent
+
+    def get(name: str, make) -> Path:
+        path = shared / name
+        with FileLock(str(path) + ".lock"):
+            if not (path / ".made").exists():
+                shutil.rmtree(path, ignore_errors=True)
+                make(path)
+                (path / ".made").touch()
+        return path
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def sweep_demos(made_once):
+    """Three SweepWithoutExceeding train-level demonstrations at 32 px, made once per test run
     (the tiny demo set of the training and baseline tests)."""
     from cotd_maniskill import gen_demos
 
-    out = tmp_path_factory.mktemp("sweep-demos")
-    gen_demos.main(["--task", "constraints", "--num-episodes", "3", "--obs-res", "32", "--out", str(out)])
-    return out
+    return made_once("sweep-demos", lambda out: gen_demos.main(
+        ["--task", "constraints", "--num-episodes", "3", "--obs-res", "32", "--out", str(out)]))
+
+
+@pytest.fixture(scope="session")
+def reasoning_demos(made_once):
+    """Four PickInOrderThenRestore train-level demonstrations at 32 px, made once per test run
+    (the grounding, draft and evaluation-runner tests)."""
+    from cotd_maniskill import gen_demos
+
+    return made_once("reasoning-demos", lambda out: gen_demos.main(
+        ["--task", "reasoning", "--num-episodes", "4", "--obs-res", "32", "--out", str(out)]))
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,6 @@ from agents.config import CoTDiffusionConfig
 from agents.drafts import DRAFT_CHANNELS, draft_channels, draft_subgoal, draft_top_view
 from agents.grounding import grounding_targets
 from agents.planner import VisualPlanner, spatial_channels
-from cotd_maniskill import gen_demos
 from cotd_maniskill.dataset import KeyframeDataset, collate
 
 TABLE = (90, 90, 90)
@@ -22,10 +21,8 @@ def _one_thread(one_torch_thread):
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory) -> KeyframeDataset:
-    out = tmp_path_factory.mktemp("reasoning-drafts")
-    gen_demos.main(["--task", "reasoning", "--num-episodes", "2", "--obs-res", "32", "--out", str(out)])
-    return KeyframeDataset(out)
+def dataset(reasoning_demos) -> KeyframeDataset:
+    return KeyframeDataset(reasoning_demos)
 
 
 def scene():

@@ -10,7 +10,6 @@ from agents.alignment import AlignmentModel
 from agents.config import CoTDiffusionConfig
 from agents.grounding import GroundingNet, grounding_targets, planner_maps, prompt_slots, unordered_next_moves
 from agents.planner import forward_backward_batch
-from cotd_maniskill import gen_demos
 from cotd_maniskill.dataset import KeyframeDataset, collate
 
 KEYS = ("x0", "x_prev", "x_cur", "seg_prev", "seg_cur", "seg_next", "step", "is_last")
@@ -22,10 +21,8 @@ def _one_thread(one_torch_thread):
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory) -> KeyframeDataset:
-    out = tmp_path_factory.mktemp("reasoning")
-    gen_demos.main(["--task", "reasoning", "--num-episodes", "4", "--obs-res", "32", "--out", str(out)])
-    return KeyframeDataset(out)
+def dataset(reasoning_demos) -> KeyframeDataset:
+    return KeyframeDataset(reasoning_demos)
 
 
 def tiny(dataset, **overrides) -> CoTDiffusionConfig:

@@ -11,7 +11,6 @@ import pytest
 import torch
 
 from agents import train
-from cotd_maniskill import gen_demos
 from cotd_maniskill.dataset import KeyframeDataset
 from eval import runner
 from eval.interface import from_primitive, observe, prompt_sample, to_primitive
@@ -29,10 +28,8 @@ def _one_thread(one_torch_thread):
 
 
 @pytest.fixture(scope="module")
-def demos(tmp_path_factory):
-    out = tmp_path_factory.mktemp("runner") / "demos"
-    gen_demos.main(["--task", "reasoning", "--num-episodes", "2", "--obs-res", str(RES), "--out", str(out)])
-    return out
+def demos(reasoning_demos):
+    return reasoning_demos  # at RES
 
 
 @pytest.fixture(scope="module")
@@ -195,7 +192,7 @@ def test_a_run_acts_on_its_drafted_subgoals_when_told(tiny_run):
 def test_training_seeds_are_refused(tiny_run, demos):
     trained = KeyframeDataset(demos).seeds()[TASK]["train"]
     assert json.loads((tiny_run / "data.json").read_text())["seeds"][TASK]["train"] == trained
-    with pytest.raises(SeedOverlapError, match=r"2 evaluation seeds .* were training seeds"):
+    with pytest.raises(SeedOverlapError, match=rf"{len(trained)} evaluation seeds .* were training seeds"):
         run_episodes(PolicySpec("cotd", run=str(tiny_run)), "reasoning", "L1", None, trained, progress=False)
     with pytest.raises(ValueError, match="differs from the policy's image size"):
         run_episodes(PolicySpec("cotd", run=str(tiny_run)), "reasoning", "L1", None, SEEDS, camera_size=64)
