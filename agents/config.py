@@ -637,7 +637,13 @@ class LowLevelConfig(ConfigBase):
       pixels within the crop around them: the object's own centre at both ends, whatever
       fraction of a pixel the maps' argmax is off); `turn_mask_grow_px` grows the changed mask
       the crops show by that many rendered pixels (an object turned in place keeps part of its
-      core unchanged, which the mask would blank); `dp` samples the features at its noisy
+      core unchanged, which the mask would blank); `turn_in_place_m` (0: off): where the pick
+      and place are closer than this (metres), both crops show the disc the change spans around
+      its centroid instead, pixels and mask channel (an object turned in place: the one changed
+      mask is the same region at both ends and matches itself best unturned);
+      `turn_read_offset_deg` (when acting; 0: off): the subgoal's crop is read turned by this
+      many degrees too, and the turn read less them, so that no candidate is matched against an
+      unresampled crop (resampling blurs every turned crop but the unturned one); `dp` samples the features at its noisy
       action and trains the maps beside its diffusion loss with weight `map_loss_weight` (with
       `turn` "rotated-crops" its yaw1 is the sampled yaw0 plus the turn matched at the sampled
       pick and place); `flip_augment` trains both on
@@ -681,6 +687,8 @@ class LowLevelConfig(ConfigBase):
     turn_augment: float = 0.5
     turn_centre: str = "pixel"  # as checkpoints saved before it existed; cpu-small centres on the change
     turn_mask_grow_px: int = 0
+    turn_in_place_m: float = 0.0
+    turn_read_offset_deg: float = 0.0
     yaw_loss_weight: float = 0.5
     map_loss_weight: float = 1.0
     flip_augment: bool = True
@@ -725,6 +733,10 @@ class LowLevelConfig(ConfigBase):
         self._one_of("turn_centre", TURN_CENTRES)
         if self.turn_mask_grow_px < 0:
             self._fail("turn_mask_grow_px", f"must be >= 0 pixels, got {self.turn_mask_grow_px!r}")
+        if not self.turn_in_place_m >= 0:
+            self._fail("turn_in_place_m", f"must be >= 0 metres (0: off), got {self.turn_in_place_m!r}")
+        if not abs(self.turn_read_offset_deg) < 180:
+            self._fail("turn_read_offset_deg", f"must be within (-180, 180) degrees, got {self.turn_read_offset_deg!r}")
         for name in ("object_colour_augment", "stack_augment", "turn_in_place_augment"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 self._fail(name, f"must be a share in [0, 1], got {getattr(self, name)!r}")

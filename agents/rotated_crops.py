@@ -19,7 +19,11 @@ what stayed (a container's walls around it, which turn with the crop but not in 
 the floors it left and reached, of different colours) is blanked; it would otherwise teach a
 shortcut (walls aligned = no turn) that fails on every novel turn. (An object turned in place
 keeps part of its core unchanged, which the mask blanks too; `LowLevelConfig.turn_mask_grow_px`
-grows the mask by a few pixels to show it.) A symmetric object matches at
+grows the mask by a few pixels to show it. And there the one changed mask both crops show is the
+same region at both ends, which matches itself best unturned: `LowLevelConfig.turn_in_place_m`
+shows instead, where the pick and place are that close, the disc the change spans around its
+centroid, as both the pixels shown and the mask channel: the object entire at both ends, and a
+mask that no turn changes.) A symmetric object matches at
 each of its symmetries, which all solve the task. Crops are taken in table metres through the top
 camera's map (`cotd_maniskill.top_view`: a pixel step is minus a table step along both axes, a
 point reflection, which commutes with rotations), and a disc mask drops the corners a turn brings
@@ -108,9 +112,10 @@ class RotatedCropTurn(nn.Module):
     pick, turned by each angle, with the subgoal's crop at the place (see the module docstring)."""
 
     def __init__(self, angles: torch.Tensor, side: int, width: int = 32, centre_on_change: bool = False,
-                 mask_grow: int = 0):
+                 mask_grow: int = 0, in_place_px: float = 0.0):
         super().__init__()
         self.side, self.centre_on_change, self.mask_grow = side, centre_on_change, mask_grow
+        self.in_place_px = in_place_px
         self.register_buffer("angles", angles.float(), persistent=False)
         self.register_buffer("mask", disc_mask(side), persistent=False)
         self.query = _encoder(4, width)
@@ -124,9 +129,14 @@ class RotatedCropTurn(nn.Module):
         turns the subgoal's crop (training: a turn the data never showed, which adds to the target)."""
         b, k, s = obs.shape[0], self.angles.shape[0], self.side
         changed = rgb_changed(obs, goal, levels_per_unit=127.5)[:, None].to(obs.dtype)
+        in_place = (pick_rc - place_rc).norm(dim=1) < self.in_place_px  # the maps' own pixels
         if self.centre_on_change:
             pick_rc, place_rc = (changed_centroid(changed[:, 0], rc, s // 2) for rc in (pick_rc, place_rc))
         changed = grown(changed, self.mask_grow)
+        if in_place.any():  # both crops about one centre, the disc in the middle of both: no turn changes it
+            place_rc = torch.where(in_place[:, None], pick_rc, place_rc)
+            disc = change_disc(changed[:, 0], pick_rc, s // 2)[:, None].to(obs.dtype)
+            changed = torch.where(in_place[:, None, None, None], disc, changed)
         q = rotated_crops(torch.cat([obs * changed, changed], dim=1), pick_rc, self.angles, s)  # what left the pick
         q = q.reshape(b * k, 4, s, s)
         goal_turn = torch.zeros(b, device=obs.device) if goal_turn is None else goal_turn
@@ -140,6 +150,19 @@ def grown(mask: torch.Tensor, pixels: int) -> torch.Tensor:
     """A (B, 1, H, W) 0/1 mask grown by `pixels` in every direction (a square neighbourhood): an
     object turned in place keeps part of its core unchanged; grown, the mask shows it too."""
     return mask if pixels <= 0 else F.max_pool2d(mask, 2 * pixels + 1, stride=1, padding=pixels)
+
+
+def change_disc(changed: torch.Tensor, centre_rc: torch.Tensor, radius: float) -> torch.Tensor:
+    """(B, H, W) bool: the disc around `centre_rc` (B, 2) out to the farthest pixel of `changed`
+    (B, H, W) within `radius` pixels of it, plus half a pixel; empty where none changed. For an
+    object turned in place, centred on the change's centroid: the whole object, its unchanged
+    core too, and the table just around it."""
+    h, w = changed.shape[-2:]
+    rows = torch.arange(h, device=centre_rc.device, dtype=centre_rc.dtype)[None, :, None]
+    cols = torch.arange(w, device=centre_rc.device, dtype=centre_rc.dtype)[None, None, :]
+    dist = ((rows - centre_rc[:, 0, None, None]) ** 2 + (cols - centre_rc[:, 1, None, None]) ** 2).sqrt()
+    reach = torch.where(changed.bool() & (dist <= radius), dist, torch.full_like(dist, -1.0)).amax(dim=(1, 2))
+    return dist <= (reach + 0.5)[:, None, None]
 
 
 def changed_centroid(changed: torch.Tensor, rc: torch.Tensor, radius: float) -> torch.Tensor:
@@ -184,8 +207,10 @@ class MapTurn(RotatedCropTurn):
         self.bins = YawBins(cfg.yaw_bins, 2 * math.pi)
         super().__init__(self.bins.angle(torch.arange(cfg.yaw_bins)),
                          crop_pixels(cfg.turn_crop_m, maps.image_grid.metres_per_pixel()),
-                         centre_on_change=cfg.turn_centre == "changed-centroid", mask_grow=cfg.turn_mask_grow_px)
+                         centre_on_change=cfg.turn_centre == "changed-centroid", mask_grow=cfg.turn_mask_grow_px,
+                         in_place_px=cfg.turn_in_place_m / maps.image_grid.metres_per_pixel())
         self.augment = cfg.turn_augment
+        self.read_offset = math.radians(cfg.turn_read_offset_deg)
         self.image_pixels = maps.image_pixels
 
     def logits(self, out, pick_rc: torch.Tensor, place_rc: torch.Tensor, goal_turn: torch.Tensor | None = None):
@@ -206,5 +231,11 @@ class MapTurn(RotatedCropTurn):
         return F.cross_entropy(logits, self.bins.index(turn)), self.bins.mean_error_deg(logits, turn)
 
     def read(self, out, pick_rc: torch.Tensor, place_rc: torch.Tensor) -> torch.Tensor:
-        """The turn (B,) radians: matching scores vary smoothly with the angle, so the peak is refined."""
-        return self.bins.angle(refined_bin(self.logits(out, pick_rc, place_rc)))
+        """The turn (B,) radians: matching scores vary smoothly with the angle, so the peak is refined.
+        With `read_offset` the subgoal's crop is turned by it too and the turn read less it: then
+        no candidate meets an unresampled crop (bilinear resampling blurs every turned crop but the
+        unturned one, which otherwise favours reading no turn at all)."""
+        if not self.read_offset:
+            return self.bins.angle(refined_bin(self.logits(out, pick_rc, place_rc)))
+        offset = torch.full((pick_rc.shape[0],), self.read_offset, device=pick_rc.device)
+        return wrap_angle(self.bins.angle(refined_bin(self.logits(out, pick_rc, place_rc, offset))) - offset)

@@ -213,3 +213,73 @@ def test_a_grown_changed_mask_shows_an_object_turned_in_place_whole():
     assert torch.equal(grown(changed, 0), changed)
     with pytest.raises(ValueError, match="turn_mask_grow_px"):
         LowLevelConfig.from_preset("cpu-small", turn_mask_grow_px=-1)
+
+
+def test_an_object_turned_in_place_is_shown_whole_only_where_pick_and_place_meet():
+    """A T turned in place by 15 degrees at 64 px keeps part of its core unchanged; the disc the
+    change spans around its centroid holds the whole T and little else (`turn_in_place_m`). The
+    option changes the crops of such a sample only: a move across the table reads as before."""
+    from agents.rotated_crops import change_disc
+    from cotd_maniskill.residual import rgb_changed
+
+    pose = (-0.1, 0.05, 0.3)
+    turned = (pose[0], pose[1], pose[2] + math.radians(15))
+    moved = (0.15, -0.2, pose[2] + math.radians(15))
+    obs = draw(64, [pose], arm=0.06)[None]
+    goal = draw(64, [turned], arm=0.06)[None]
+    obj = (obs[:, 0] > -0.1) | (goal[:, 0] > -0.1)
+    changed = rgb_changed(obs, goal, levels_per_unit=127.5)
+    centre = changed_centroid(changed, table_to_pixel(torch.tensor([pose[:2]]), 64), radius=10)
+    disc = change_disc(changed, centre, radius=10)
+    share = lambda mask: float((mask & obj).sum() / obj.sum())
+    assert share(changed) < 0.9
+    assert share(disc) == 1.0
+    assert disc.sum() < 3 * obj.sum()  # the T and the table just around it, not the whole crop
+    assert not change_disc(torch.zeros_like(changed), centre, radius=10).any()
+
+    as_uint8 = lambda p: ((draw(32, [p], arm=0.06) + 1) * 127.5).round().clamp(0, 255).to(torch.uint8)
+    prev = torch.stack([torch.stack([as_uint8(pose)] * 2)] * 2)  # the tiny preset's 32 px
+    cur = torch.stack([torch.stack([as_uint8(turned)] * 2), torch.stack([as_uint8(moved)] * 2)])
+    pick_xy = torch.tensor([pose[:2], pose[:2]])
+    place_xy = torch.tensor([turned[:2], moved[:2]])
+    logits = {}
+    for in_place_m in (0.0, 0.01):
+        torch.manual_seed(0)
+        cfg = LowLevelConfig.from_preset("cpu-tiny", head="gcbc", encoder="top-view-maps", turn="rotated-crops",
+                                         turn_centre="changed-centroid", turn_in_place_m=in_place_m)
+        head = LowLevelPolicy(cfg).head.eval()
+        with torch.no_grad():
+            out = head.maps(prev, cur, torch.zeros(2, dtype=torch.long))
+            logits[in_place_m] = head.turn_yaw.logits(out, head.maps.grid.to_pixel(pick_xy),
+                                                      head.maps.grid.to_pixel(place_xy))
+    assert not torch.allclose(logits[0.0][0], logits[0.01][0], atol=1e-4)  # in place: the whole T shown
+    assert torch.equal(logits[0.0][1], logits[0.01][1])  # a move: as before
+    with pytest.raises(ValueError, match="turn_in_place_m"):
+        LowLevelConfig.from_preset("cpu-small", turn_in_place_m=-0.01)
+
+
+def test_a_read_offset_turns_the_subgoal_crop_and_takes_the_offset_off_the_turn():
+    """`turn_read_offset_deg` (acting only): the turn is read against the subgoal's crop turned
+    by the offset, less the offset, so a candidate turn of 0 meets a resampled crop like every
+    other; training is unchanged."""
+    as_uint8 = lambda p: ((draw(32, [p], arm=0.06) + 1) * 127.5).round().clamp(0, 255).to(torch.uint8)
+    pose, turned = (-0.1, 0.05, 0.3), (-0.1, 0.05, 0.3 + math.radians(40))
+    prev = torch.stack([torch.stack([as_uint8(pose)] * 2)])
+    cur = torch.stack([torch.stack([as_uint8(turned)] * 2)])
+    xy = torch.tensor([pose[:2]])
+    reads = {}
+    for offset in (0.0, 15.0):
+        torch.manual_seed(0)
+        cfg = LowLevelConfig.from_preset("cpu-tiny", head="gcbc", encoder="top-view-maps", turn="rotated-crops",
+                                         turn_centre="changed-centroid", turn_read_offset_deg=offset)
+        head = LowLevelPolicy(cfg).head.eval()
+        with torch.no_grad():
+            out = head.maps(prev, cur, torch.zeros(1, dtype=torch.long))
+            rc = head.maps.grid.to_pixel(xy)
+            reads[offset] = head.turn_yaw.read(out, rc, rc)
+            offset_rad = torch.tensor([math.radians(offset)])
+            by_hand = head.turn_yaw.bins.angle(refined_bin(head.turn_yaw.logits(out, rc, rc, offset_rad))) - offset_rad
+    assert torch.allclose(reads[15.0], torch.remainder(by_hand + math.pi, 2 * math.pi) - math.pi, atol=1e-6)
+    assert not torch.allclose(reads[0.0], reads[15.0])
+    with pytest.raises(ValueError, match="turn_read_offset_deg"):
+        LowLevelConfig.from_preset("cpu-small", turn_read_offset_deg=200)
