@@ -215,6 +215,20 @@ def test_a_grown_changed_mask_shows_an_object_turned_in_place_whole():
         LowLevelConfig.from_preset("cpu-small", turn_mask_grow_px=-1)
 
 
+
+def tiny_top_views(*poses) -> torch.Tensor:
+    """(B, 2, 3, 32, 32) uint8: both views of a T at each pose, at the tiny preset's 32 px."""
+    as_uint8 = lambda p: ((draw(32, [p], arm=0.06) + 1) * 127.5).round().clamp(0, 255).to(torch.uint8)
+    return torch.stack([torch.stack([as_uint8(p)] * 2) for p in poses])
+
+
+def untrained_turn_head(**options):
+    """The tiny preset's map `gcbc` head reading rotated crops centred on the change, seeded."""
+    torch.manual_seed(0)
+    cfg = LowLevelConfig.from_preset("cpu-tiny", head="gcbc", encoder="top-view-maps", turn="rotated-crops",
+                                     turn_centre="changed-centroid", **options)
+    return LowLevelPolicy(cfg).head.eval()
+
 def test_an_object_turned_in_place_is_shown_whole_only_where_pick_and_place_meet():
     """A T turned in place by 15 degrees at 64 px keeps part of its core unchanged; the disc the
     change spans around its centroid holds the whole T and little else (`turn_in_place_m`). The
@@ -237,17 +251,12 @@ def test_an_object_turned_in_place_is_shown_whole_only_where_pick_and_place_meet
     assert disc.sum() < 3 * obj.sum()  # the T and the table just around it, not the whole crop
     assert not change_disc(torch.zeros_like(changed), centre, radius=10).any()
 
-    as_uint8 = lambda p: ((draw(32, [p], arm=0.06) + 1) * 127.5).round().clamp(0, 255).to(torch.uint8)
-    prev = torch.stack([torch.stack([as_uint8(pose)] * 2)] * 2)  # the tiny preset's 32 px
-    cur = torch.stack([torch.stack([as_uint8(turned)] * 2), torch.stack([as_uint8(moved)] * 2)])
+    prev, cur = tiny_top_views(pose, pose), tiny_top_views(turned, moved)
     pick_xy = torch.tensor([pose[:2], pose[:2]])
     place_xy = torch.tensor([turned[:2], moved[:2]])
     logits = {}
     for in_place_m in (0.0, 0.01):
-        torch.manual_seed(0)
-        cfg = LowLevelConfig.from_preset("cpu-tiny", head="gcbc", encoder="top-view-maps", turn="rotated-crops",
-                                         turn_centre="changed-centroid", turn_in_place_m=in_place_m)
-        head = LowLevelPolicy(cfg).head.eval()
+        head = untrained_turn_head(turn_in_place_m=in_place_m)
         with torch.no_grad():
             out = head.maps(prev, cur, torch.zeros(2, dtype=torch.long))
             logits[in_place_m] = head.turn_yaw.logits(out, head.maps.grid.to_pixel(pick_xy),
@@ -262,17 +271,12 @@ def test_a_read_offset_turns_the_subgoal_crop_and_takes_the_offset_off_the_turn(
     """`turn_read_offset_deg` (acting only): the turn is read against the subgoal's crop turned
     by the offset, less the offset, so a candidate turn of 0 meets a resampled crop like every
     other; training is unchanged."""
-    as_uint8 = lambda p: ((draw(32, [p], arm=0.06) + 1) * 127.5).round().clamp(0, 255).to(torch.uint8)
     pose, turned = (-0.1, 0.05, 0.3), (-0.1, 0.05, 0.3 + math.radians(40))
-    prev = torch.stack([torch.stack([as_uint8(pose)] * 2)])
-    cur = torch.stack([torch.stack([as_uint8(turned)] * 2)])
+    prev, cur = tiny_top_views(pose), tiny_top_views(turned)
     xy = torch.tensor([pose[:2]])
     reads = {}
     for offset in (0.0, 15.0):
-        torch.manual_seed(0)
-        cfg = LowLevelConfig.from_preset("cpu-tiny", head="gcbc", encoder="top-view-maps", turn="rotated-crops",
-                                         turn_centre="changed-centroid", turn_read_offset_deg=offset)
-        head = LowLevelPolicy(cfg).head.eval()
+        head = untrained_turn_head(turn_read_offset_deg=offset)
         with torch.no_grad():
             out = head.maps(prev, cur, torch.zeros(1, dtype=torch.long))
             rc = head.maps.grid.to_pixel(xy)
