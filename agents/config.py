@@ -643,8 +643,9 @@ class LowLevelConfig(ConfigBase):
       mask is the same region at both ends and matches itself best unturned);
       `turn_read_offset_deg` (when acting; 0: off): the subgoal's crop is read turned by this
       many degrees too, and the turn read less them, so that no candidate is matched against an
-      unresampled crop (resampling blurs every turned crop but the unturned one); `dp` samples the features at its noisy
-      action and trains the maps beside its diffusion loss with weight `map_loss_weight` (with
+      unresampled crop (resampling blurs every turned crop but the unturned one); `dp` samples
+      the features at its noisy action and trains the maps beside its diffusion loss with
+      weight `map_loss_weight` (with
       `turn` "rotated-crops" its yaw1 is the sampled yaw0 plus the turn matched at the sampled
       pick and place); `flip_augment` trains both on
       samples mirrored at random about the workspace's axes, `reverse_augment` on pick-and-place
