@@ -21,6 +21,7 @@ import math
 import os
 from dataclasses import replace
 from pathlib import Path
+from typing import Any, Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -31,7 +32,8 @@ from safetensors.torch import load_model, save_model
 from agents.config import (PART_CONFIGS, AlignmentConfig, ConfigBase, MaskDecoderConfig, ProgressHeadConfig,
                            check_embed_dims)
 from agents.encoder import MultimodalEncoder
-from agents.grounding import GroundingNet, grounding_targets, prompt_slots, unordered_next_moves
+from agents.grounding import (GroundingNet, frame_phases, grounding_targets, move_phases, moves_by_step, prompt_slots,
+                              unordered_next_moves)
 from agents.top_view_maps import recolour_objects
 from agents.layers import CrossAttentionBlock, SelfAttentionBlock, concat_packed, last_token, pack, mlp
 from cotd_maniskill.residual import RESIDUAL_THRESHOLD, residual_mask
@@ -187,6 +189,19 @@ def chosen_step_hit(out: dict, seg: torch.Tensor, moves: list[dict], valid: torc
     return sum(hits) / len(hits)
 
 
+def episode_frame_phases(batch: Mapping[str, Any], frames: Sequence[int], top_view: int, min_pixels: int,
+                         streams: int = 2, device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
+    """`grounding.progress="phase"`: (phase of the step into each frame, phase of the step from
+    it) (`grounding.frame_phases`) for the `frames` of `streams` stream-major copies of the
+    batch's samples, from each sample's keyframe segmentations (`episode_seg`)."""
+    episodes, tables = list(batch["episode_seg"]), list(batch["objects"])
+    phases = [move_phases(moves_by_step(e[:, top_view], table, min_pixels)) for e, table in zip(episodes, tables)]
+    pairs = [frame_phases(phases[row % len(phases)], int(f)) for row, f in enumerate(frames)]
+    if len(pairs) != streams * len(phases):
+        raise ValueError(f"{len(pairs)} frames for {len(phases)} samples in {streams} streams")
+    return (torch.tensor([p[0] for p in pairs], device=device), torch.tensor([p[1] for p in pairs], device=device))
+
+
 def recoloured_for_grounding(t: dict[str, torch.Tensor], slots, objects: list, cfg) -> tuple[dict, object]:
     """`grounding.object_colour_augment`: a share of the samples with every object recoloured
     alike in x_0, x_{i-1}, x_i (their top views) and in the prompt's images of it
@@ -309,10 +324,15 @@ class AlignmentModel(nn.Module):
         valid &= torch.cat([torch.ones_like(t["is_last"]), ~t["is_last"]])
         subgoals = torch.cat([t["step"] - 1, t["step"]])
         hint = source & valid[:, None, None] if teacher_forced else None
-        out = g(t["x0"], torch.cat([t["x_prev"], t["x_cur"]]), subgoals, slots, source_hint=hint)
-        if g.cfg.source_any_unplaced and "episode_seg" not in batch:
-            raise KeyError("grounding.source_any_unplaced needs the batch's 'episode_seg' (the segmentations of all "
-                           "the episode's keyframes: KeyframeDataset.with_fields(episode=True))")
+        for option, on in (("source_any_unplaced", g.cfg.source_any_unplaced), ("progress='phase'", g.cfg.progress == "phase")):
+            if on and "episode_seg" not in batch:
+                raise KeyError(f"grounding.{option} needs the batch's 'episode_seg' (the segmentations of all "
+                               "the episode's keyframes: KeyframeDataset.with_fields(episode=True))")
+        phase = next_phase = None
+        if g.cfg.progress == "phase":
+            phase, next_phase = episode_frame_phases(batch, subgoals.tolist(), v, g.cfg.min_changed_pixels,
+                                                     device=t["x0"].device)
+        out = g(t["x0"], torch.cat([t["x_prev"], t["x_cur"]]), subgoals, slots, source_hint=hint, phase=phase)
         moves = None
         # the valid next moves, for the option's loss or the held-out step hit (not on the default training path)
         if "episode_seg" in batch and (g.cfg.source_any_unplaced or not teacher_forced):  # both streams
@@ -327,7 +347,7 @@ class AlignmentModel(nn.Module):
                 for before, _ in m.values():
                     choices[row] |= before
         loss, info = g.loss(out, source, destination, valid, torch.cat([torch.zeros_like(t["is_last"]), t["is_last"]]),
-                            source_choices=choices if g.cfg.source_any_unplaced else None)
+                            source_choices=choices if g.cfg.source_any_unplaced else None, next_phase=next_phase)
         if moves is not None and not teacher_forced and valid.any():
             info["step_hit"] = chosen_step_hit(out, torch.cat([t["seg_prev"][:, v], t["seg_cur"][:, v]]), moves, valid)
         return loss, info

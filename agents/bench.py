@@ -188,6 +188,8 @@ def print_grounding_table(run: Path, results: dict[str, dict[str, float]]) -> No
               f"{100 * r['done_acc']:7.0f}%")
         if "source_demo_hit" in r:
             print(f"{'':32s} {'':7s} {100 * r['source_demo_hit']:6.0f}% (source: the demonstrated object)")
+        if "phase_acc" in r:
+            print(f"{'':32s} {'':7s} {100 * r['phase_acc']:6.0f}% (phase: the next step's phase, grounding.progress=phase)")
         if "step_hit" in r:
             print(f"{'':32s} {'':7s} {100 * r['step_hit']:6.0f}% (step: the source on an object the demonstration "
                   f"moves in the rest of the phase, the destination where that object lands)")

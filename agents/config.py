@@ -415,6 +415,10 @@ class ProgressHeadConfig(ConfigBase):
             self._fail("loss_weight", f"must be >= 0, got {self.loss_weight!r}")
 
 
+#: What the grounding module's context knows of the chain's progress (`GroundingConfig.progress`).
+GROUNDING_PROGRESS = ("count", "phase")
+
+
 @dataclass
 class GroundingConfig(ConfigBase):
     """The grounding maps (`agents.grounding`; a departure from the paper, off in the `paper`
@@ -444,7 +448,14 @@ class GroundingConfig(ConfigBase):
     module's own maps, as at test time. `object_colour_augment`: the share of alignment samples
     whose objects each get a random colour, the same in x_0, the current images and the prompt's
     images (`agents.alignment.recoloured_for_grounding`), so that the template match cannot lean
-    on the training objects' colours. Measured:
+    on the training objects' colours. `progress` is what the context knows of how far the chain
+    is: "count", the number of subgoals drawn (the reference-free default: it tells the first
+    step of a "... then restore" chain from its last, but a count never seen in training, a
+    longer chain's, reads an untrained embedding), or "phase": whether any subgoal was drawn and
+    whether the chain is past its first phase (`grounding.move_phases`; the demonstrations' in
+    training, at test time latched from the module's own `phase` output, which predicts the
+    phase of the next move), the same at every horizon; `phase_loss_weight` weighs that
+    output's loss. Measured:
     docs/results.md#grounding-maps, #rearrange-the-destination-conditioned-on-the-source,
     #rearrange-any-unplaced-object-as-the-next-source and
     #a-drawn-draft-of-the-subgoal-from-the-grounding-maps."""
@@ -461,6 +472,8 @@ class GroundingConfig(ConfigBase):
     text_buckets: int = 256
     map_loss_weight: float = 1.0
     done_loss_weight: float = 1.0
+    progress: str = "count"
+    phase_loss_weight: float = 1.0
     min_changed_pixels: int = 2
     destination_from_source: bool = False
     source_any_unplaced: bool = False
@@ -478,7 +491,8 @@ class GroundingConfig(ConfigBase):
                                    f"{2 ** (len(self.channels) - 1)}, got {self.image_size}")
         if self.top_view_index < 0:
             self._fail("top_view_index", f"must be >= 0, got {self.top_view_index}")
-        for name in ("map_loss_weight", "done_loss_weight"):
+        self._one_of("progress", GROUNDING_PROGRESS)
+        for name in ("map_loss_weight", "done_loss_weight", "phase_loss_weight"):
             if getattr(self, name) < 0:
                 self._fail(name, f"must be >= 0, got {getattr(self, name)!r}")
         if not 0.0 <= self.object_colour_augment <= 1.0:

@@ -151,29 +151,53 @@ def moved_objects(seg_from: torch.Tensor, seg_to: torch.Tensor, objects: Mapping
     return moved
 
 
+def moves_by_step(episode: torch.Tensor, objects: Mapping[int, Any], min_pixels: int) -> list[list[int]]:
+    """The ids of `objects` moved at each step 1..K of an episode, from the top-view
+    segmentations (K + 1, H, W) of its keyframes x_0..x_K (`moved_objects`' rule)."""
+    return [moved_objects(episode[j - 1], episode[j], objects, min_pixels) for j in range(1, episode.shape[0])]
+
+
+def move_phases(moved_at: Sequence[Sequence[int]]) -> list[int]:
+    """The phase (0, 1, ...) of each step 1..K, from what each step moved (`moves_by_step`):
+    phases split the episode's moves greedily from the start where an object would move a
+    second time ("... then restore" moves each object again; a final demand moves one a third
+    time)."""
+    phases, phase, in_phase = [], 0, set()
+    for moved in moved_at:
+        if any(key in in_phase for key in moved):
+            phase, in_phase = phase + 1, set()
+        in_phase.update(moved)
+        phases.append(phase)
+    return phases
+
+
+def frame_phases(phases: Sequence[int], frame: int) -> tuple[int, int]:
+    """`grounding.progress="phase"`: at keyframe x_frame of an episode whose steps 1..K have
+    `phases` (`move_phases`), (the phase of the step that led to x_frame, 0 at x_0; that of the
+    step from x_frame, the last step's at x_K), each clipped to 1: 0 "the first phase", 1 "a
+    later one"."""
+    before = phases[frame - 1] if frame >= 1 else 0
+    after = phases[frame] if frame < len(phases) else phases[-1] if phases else 0
+    return min(before, 1), min(after, 1)
+
+
 def unordered_next_moves(episode: torch.Tensor, frame: int, objects: Mapping[int, Any], min_pixels: int
                          ) -> dict[int, tuple[torch.Tensor, torch.Tensor]]:
     """`grounding.source_any_unplaced`: the moves the demonstration could equally make next from
     keyframe `frame`, from the top-view segmentations (K + 1, H, W) of all its keyframes x_0..x_K:
     {object id: (its pixels in x_frame, its pixels after its move)} for every object it moves in
-    the rest of the current phase, less those whose landing another object that the episode
-    moves occupies in x_frame (a distractor on its goal must go first; an object that never
-    moves, a container, is a place to land in, not an obstacle). Phases split the episode's moves greedily from
-    the start where an object would move a second time ("... then restore" moves each object
-    again; a final demand moves one a third time)."""
-    moves: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
-    in_phase: set[int] = set()
+    the rest of the current phase (`move_phases`), less those whose landing another object that
+    the episode moves occupies in x_frame (a distractor on its goal must go first; an object that
+    never moves, a container, is a place to land in, not an obstacle)."""
     now = episode[frame]
-    moved_at = [moved_objects(episode[j - 1], episode[j], objects, min_pixels) for j in range(1, episode.shape[0])]
-    for j, moved in enumerate(moved_at, start=1):
-        if any(key in in_phase for key in moved):  # a new phase from step j
-            if moves:
-                break  # the phase that holds step frame + 1 ended at step j - 1
-            in_phase = set()
-        in_phase.update(moved)
-        if j > frame:
-            for key in moved:
-                moves[key] = (now == key, episode[j] == key)
+    moved_at = moves_by_step(episode, objects, min_pixels)
+    phases = move_phases(moved_at)
+    moves: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+    for j in range(frame + 1, len(moved_at) + 1):
+        if phases[j - 1] != phases[frame]:
+            break
+        for key in moved_at[j - 1]:
+            moves[key] = (now == key, episode[j] == key)
     movers = sorted({key for moved in moved_at for key in moved})
     others = torch.isin(now, torch.tensor(movers, dtype=now.dtype, device=now.device))
     return {key: (before, after) for key, (before, after) in moves.items()
@@ -196,13 +220,16 @@ class GroundingNet(nn.Module):
         self.feature_out = nn.Conv2d(cfg.feature_channels[0], cfg.feature_channels[0], 1)
         self.log_scale = nn.Parameter(torch.tensor(float(np.log(5.0))))
         self.words = nn.EmbeddingBag(cfg.text_buckets, d, mode="mean")
-        self.steps = nn.Embedding(cfg.max_steps, d)
+        # progress "phase": 2 x phase (0 first, 1 later) + whether any subgoal was drawn
+        self.steps = nn.Embedding(cfg.max_steps if cfg.progress == "count" else 4, d)
         self.context = mlp([2 * d + 2 * a, 2 * d, d])
         self.pointer = nn.Linear(d, 2 * 3 * a)
         self.context_planes = nn.Linear(d, CONTEXT_CHANNELS)
         self.trunk = TopViewUNet(9 + 3 * a + 2 + CONTEXT_CHANNELS, cfg.channels)
         self.maps_out = nn.Conv2d(cfg.channels[0], 2, 1)
         self.done_out = mlp([2 * cfg.channels[0] + d, 2 * d, 1])
+        if cfg.progress == "phase":
+            self.phase_out = mlp([2 * cfg.channels[0] + d, 2 * d, 1])
         if cfg.destination_from_source:
             # reads the trunk beside 3 maps: the source's match in the scene images and in x_0, the source map
             self.destination_head = nn.Sequential(nn.Conv2d(cfg.channels[0] + 3, cfg.channels[0], 3, padding=1),
@@ -278,13 +305,25 @@ class GroundingNet(nn.Module):
             in_scenes = (sims * masks.repeat(streams, 1, 1, 1)).sum(1) * scale
         return torch.stack([in_scenes, in_x0], dim=1)
 
+    def progress(self, subgoals: torch.Tensor, phase: torch.Tensor | None) -> torch.Tensor:
+        """The context's progress index of each sample (`GroundingConfig.progress`): the
+        subgoal count (clipped to `max_steps` - 1), or 2 x `phase` (the phase of the step that
+        led to x, 0 or 1) + whether any subgoal was drawn."""
+        if self.cfg.progress == "count":
+            return subgoals.long().clamp(0, self.cfg.max_steps - 1)
+        if phase is None or phase.shape != subgoals.shape:
+            raise ValueError(f"grounding.progress='phase' needs each sample's phase, shaped as the subgoal counts "
+                             f"{tuple(subgoals.shape)}; got {None if phase is None else tuple(phase.shape)}")
+        return (subgoals > 0).long() + 2 * phase.long().clamp(0, 1).to(subgoals.device)
+
     def forward(self, x0: torch.Tensor, x: torch.Tensor, subgoals: torch.Tensor, slots: PromptSlots,
-                source_hint: torch.Tensor | None = None) -> dict:
+                source_hint: torch.Tensor | None = None, phase: torch.Tensor | None = None) -> dict:
         """x0 and the prompts (`slots`) for B samples; x and subgoals for S B (S streams of the
         same samples, stream-major: x0 and the prompts are encoded once). `source_hint` (S B, H, W)
         bool, the demonstrated source pixels: with `destination_from_source` the destination is
         read from it where it has pixels (teacher forcing in training), else from the predicted
-        source map."""
+        source map. `phase` (S B,): with `progress="phase"`, the phase of the step that led to
+        each x (`frame_phases`); the output's "phase" logit is then that of the next step."""
         x0, x = self.top(x0), self.top(x)
         b = x0.shape[0]
         if slots.filled.shape[0] != b or x.shape[0] % b or subgoals.shape != (x.shape[0],):
@@ -292,7 +331,7 @@ class GroundingNet(nn.Module):
                              f"{tuple(subgoals.shape)} (a multiple of the x0 batch)")
         streams = x.shape[0] // b
         priors, fx, fx0 = self.priors(x0, x, slots)
-        steps = subgoals.long().clamp(0, self.cfg.max_steps - 1).to(x.device)
+        steps = self.progress(subgoals.to(x.device), phase)
         prompt = torch.cat([self.words(slots.words, slots.offsets), slots.filled.float(), slots.scene.float()], 1)
         context = self.context(torch.cat([prompt.repeat(streams, 1), self.steps(steps)], dim=1))
         x0 = x0.repeat(streams, 1, 1, 1)
@@ -304,6 +343,8 @@ class GroundingNet(nn.Module):
         maps = self.maps_out(trunk)
         pooled = torch.cat([trunk.mean((2, 3)), trunk.amax((2, 3)), context], dim=1)
         out = {"source": maps[:, 0], "destination": maps[:, 1], "done": self.done_out(pooled)[:, 0]}
+        if self.cfg.progress == "phase":
+            out["phase"] = self.phase_out(pooled)[:, 0]
         if self.cfg.destination_from_source:
             source = maps[:, 0].flatten(1).softmax(1).view_as(maps[:, 0]).detach()
             if source_hint is not None:
@@ -318,9 +359,11 @@ class GroundingNet(nn.Module):
         return out
 
     def loss(self, out: dict, source: torch.Tensor, destination: torch.Tensor, valid: torch.Tensor,
-             done: torch.Tensor, source_choices: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+             done: torch.Tensor, source_choices: torch.Tensor | None = None,
+             next_phase: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
         """Cross-entropy of each map's softmax over the pixels against the uniform distribution
-        over the target pixels (samples with a `valid` target only), BCE on done. With
+        over the target pixels (samples with a `valid` target only), BCE on done (and, with
+        `progress="phase"`, on the next step's phase `next_phase` (B,) 0 / 1). With
         `source_choices` (B, H, W) bool (`source_any_unplaced`: the pixels of every valid next
         source) the source term is instead -log of the map's mass on those pixels, so the map may
         settle on any one of them. The info's `*_hit` is the share of valid samples whose most
@@ -353,7 +396,15 @@ class GroundingNet(nn.Module):
         done_loss = F.binary_cross_entropy_with_logits(out["done"], done.float())
         info["done_loss"] = done_loss.item()
         info["done_acc"] = ((out["done"] > 0) == done.bool()).float().mean().item()
-        return cfg.map_loss_weight * map_loss + cfg.done_loss_weight * done_loss, info
+        loss = cfg.map_loss_weight * map_loss + cfg.done_loss_weight * done_loss
+        if "phase" in out:
+            if next_phase is None:
+                raise ValueError("grounding.progress='phase': the loss needs each sample's next phase")
+            phase_loss = F.binary_cross_entropy_with_logits(out["phase"], next_phase.float())
+            info["phase_loss"] = phase_loss.item()
+            info["phase_acc"] = ((out["phase"] > 0) == next_phase.bool()).float().mean().item()
+            loss = loss + cfg.phase_loss_weight * phase_loss
+        return loss, info
 
 
 def planner_maps(out: dict) -> torch.Tensor:

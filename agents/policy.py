@@ -53,7 +53,7 @@ from safetensors.torch import load_model, save_model
 from torch import nn
 
 from agents import samplers
-from agents.alignment import AlignmentModel
+from agents.alignment import AlignmentModel, episode_frame_phases
 from agents.config import PART_CONFIGS, CoTDiffusionConfig
 from agents.drafts import draft_channels, draft_subgoal
 from agents.ema import make_ema
@@ -134,11 +134,13 @@ class CoTDiffusionPolicy(nn.Module):
         return self.planner.null_token.device
 
     def stage_fields(self, stage: str) -> dict[str, Any]:
-        """`STAGE_FIELDS[stage]`, plus every keyframe's segmentation (`episode_seg`) for the align
-        stage when `grounding.source_any_unplaced` needs it (read only then: it is per-sample I/O)."""
+        """`STAGE_FIELDS[stage]`, plus every keyframe's segmentation (`episode_seg`) where the
+        grounding module needs it (read only then: it is per-sample I/O): the align stage with
+        `grounding.source_any_unplaced`, the align and planner stages with `progress="phase"`."""
         fields = dict(self.STAGE_FIELDS[stage])
         grounding = getattr(getattr(self, "alignment", None), "grounding", None)
-        if stage == "align" and grounding is not None and grounding.cfg.source_any_unplaced:
+        if grounding is not None and ((stage == "align" and grounding.cfg.source_any_unplaced)
+                                      or (stage in ("align", "planner") and grounding.cfg.progress == "phase")):
             fields["episode"] = True
         return fields
 
@@ -168,7 +170,8 @@ class CoTDiffusionPolicy(nn.Module):
             spatial = backward = None
             if self.cfg.planner.grounding_maps:
                 spatial, _ = self.grounding_maps(batch["x0"], batch["x_prev"], batch["step"] - 1, batch["prompt"],
-                                                 source_hint=self.demonstrated_source(batch))
+                                                 source_hint=self.demonstrated_source(batch),
+                                                 phase=self.demonstrated_phase(batch, batch["step"] - 1))
                 if self.cfg.planner.grounded_draft:  # backward: the object moved back, drafted from x_i
                     ids = _object_ids(batch)
                     drawn = self.demonstrated_maps(batch, spatial) if self.cfg.planner.draft_from_demonstration \
@@ -193,6 +196,20 @@ class CoTDiffusionPolicy(nn.Module):
         finally:
             self.alignment.train(was_training)
         return planner_condition(prompt_tokens, prompt_mask, z)
+
+    def demonstrated_phase(self, batch: Mapping[str, Any], frames: torch.Tensor) -> torch.Tensor | None:
+        """With `grounding.progress="phase"`, the phase (B,) of the demonstration's step into
+        each sample's keyframe `frames` (from its `episode_seg`), for the grounding module's
+        context; else None."""
+        g = self.cfg.grounding
+        if g.progress != "phase":
+            return None
+        if "episode_seg" not in batch:
+            raise KeyError("grounding.progress='phase' needs the batch's 'episode_seg' (the segmentations of all the "
+                           "episode's keyframes)")
+        phase, _ = episode_frame_phases(batch, torch.as_tensor(frames).tolist(), g.top_view_index,
+                                        g.min_changed_pixels, streams=1, device=self.device)
+        return phase
 
     def demonstrated_source(self, batch: Mapping[str, Any]) -> torch.Tensor | None:
         """With `grounding.source_any_unplaced` and `planner_on_one_source`, the pixels (B, H, W) of the object the
@@ -233,13 +250,14 @@ class CoTDiffusionPolicy(nn.Module):
         return seg == peak
 
     @torch.no_grad()
-    def grounding_maps(self, x0, x, subgoals, prompts, source_hint: torch.Tensor | None = None
-                       ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def grounding_maps(self, x0, x, subgoals, prompts, source_hint: torch.Tensor | None = None,
+                       phase: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The frozen grounding module (eval mode, no gradients) on (x_0, x, the number of subgoals
         drawn before x's, the prompts): the planner's maps (B, 2, H, W) and the module's outputs.
         `source_hint` (B, H, W) bool, a chosen source's pixels (samples without any keep the
         module's own): the source map is restricted to them and the destination conditioned on
-        them (`destination_from_source`)."""
+        them (`destination_from_source`). `phase` (B,): the chain's phase at x
+        (`grounding.progress="phase"`)."""
         grounding = self.alignment.grounding
         if grounding is None:
             raise RuntimeError("this policy has no grounding module (grounding.enabled=false)")
@@ -248,7 +266,8 @@ class CoTDiffusionPolicy(nn.Module):
         try:
             slots = prompt_slots(list(prompts), grounding.cfg, self.device)
             hint = None if source_hint is None else source_hint.to(self.device)
-            out = grounding(x0.to(self.device), x.to(self.device), torch.as_tensor(subgoals), slots, source_hint=hint)
+            out = grounding(x0.to(self.device), x.to(self.device), torch.as_tensor(subgoals), slots, source_hint=hint,
+                            phase=None if phase is None else torch.as_tensor(phase))
             if hint is not None:
                 given = hint.flatten(1).any(1)[:, None, None]
                 out["source"] = torch.where(given & ~hint, torch.finfo(out["source"].dtype).min, out["source"])
@@ -293,7 +312,7 @@ class CoTDiffusionPolicy(nn.Module):
             prompt_tokens, prompt_mask = self.alignment.encoder.encode_prompt([prompt])
         self._loop = {"prompt": prompt, "prompt_tokens": prompt_tokens, "prompt_mask": prompt_mask, "obs0": None,
                       "rgb0": None, "generator": generator, "subgoals": 0, "reached": 0, "last_rgb": None,
-                      "failed_picks": FailedPicks(self.cfg.low_level.top_view_index)}
+                      "phase": 0, "next_phase": 0, "failed_picks": FailedPicks(self.cfg.low_level.top_view_index)}
         self.last_subgoal, self.last_info = None, {}
         if obs is not None:
             o = self._observation(obs)
@@ -365,20 +384,25 @@ class CoTDiffusionPolicy(nn.Module):
                                              or top_view_changed(loop["last_rgb"], o["rgb"],
                                                                  cfg.grounding.top_view_index)):
             loop["reached"] += 1
+            # progress "phase": the step just made is in the phase predicted for it; a phase, once entered, stays
+            loop["phase"] = max(loop["phase"], loop["next_phase"])
         if self.alignment.grounding is not None:
+            phase = torch.tensor([loop["phase"]])
             spatial, grounded = self.grounding_maps(loop["rgb0"], o["rgb"], torch.tensor([loop["reached"]]),
-                                                    [loop["prompt"]])
+                                                    [loop["prompt"]], phase=phase)
             committed = self.committed_source(grounded["source"], o)
             if committed is not None:  # the maps as the planner was trained on them: one object's
                 spatial, grounded = self.grounding_maps(loop["rgb0"], o["rgb"], torch.tensor([loop["reached"]]),
-                                                        [loop["prompt"]], source_hint=committed)
+                                                        [loop["prompt"]], source_hint=committed, phase=phase)
+            if "phase" in grounded:
+                loop["next_phase"] = int(grounded["phase"].item() > 0)
             if cfg.inference.done_from == "grounding":
                 done_logit = grounded["done"]
             maps = spatial
             spatial = spatial if cfg.planner.grounding_maps else None
         done_prob = torch.sigmoid(done_logit).item()
         self.last_info = {"done_prob": done_prob, "progress": progress.item(), "subgoals": loop["subgoals"],
-                          "reached": loop["reached"]}
+                          "reached": loop["reached"], "phase": loop["phase"]}
         limit = cfg.inference.max_subgoals
         says_done = done_prob >= cfg.inference.done_threshold and loop["subgoals"] >= cfg.inference.min_subgoals
         if says_done or (limit is not None and loop["subgoals"] >= limit):

@@ -186,7 +186,10 @@ def sample_condition(policy: CoTDiffusionPolicy, s: dict[str, Any]):
                                               [s["prompt"]], o["object_ids"])
     spatial = None
     if policy.cfg.planner.grounding_maps:
-        spatial, _ = policy.grounding_maps(o0["rgb"], o["rgb"], torch.tensor([int(s["step"]) - 1]), [s["prompt"]])
+        frame = torch.tensor([int(s["step"]) - 1])
+        phase = None if policy.cfg.grounding.progress != "phase" else \
+            policy.demonstrated_phase({"episode_seg": [s["episode_seg"]], "objects": [s["objects"]]}, frame)
+        spatial, _ = policy.grounding_maps(o0["rgb"], o["rgb"], frame, [s["prompt"]], phase=phase)
         if policy.cfg.planner.grounded_draft:
             spatial = policy.with_draft(spatial, o["rgb"], o["seg"], o["object_ids"])
     return o, cond, cond_mask, spatial

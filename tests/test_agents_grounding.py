@@ -8,7 +8,8 @@ import torch
 
 from agents.alignment import AlignmentModel
 from agents.config import CoTDiffusionConfig
-from agents.grounding import GroundingNet, grounding_targets, planner_maps, prompt_slots, unordered_next_moves
+from agents.grounding import (GroundingNet, frame_phases, grounding_targets, move_phases, moves_by_step, planner_maps,
+                              prompt_slots, unordered_next_moves)
 from agents.planner import forward_backward_batch
 from cotd_maniskill.dataset import KeyframeDataset, collate
 
@@ -117,10 +118,9 @@ def test_any_unplaced_source_scores_the_set_of_valid_next_sources():
     assert default["source_hit"] == 0.0 and default["source_loss"] > 20
 
 
-def test_the_unordered_next_moves_stop_at_a_new_phase_and_skip_an_occupied_landing():
-    """Rearrange then restore: A, B to their goals (B's goal held by distractor D, moved first),
-    then A and B back. From the start D and A may go next (B's goal is taken); after D, A and B;
-    from the restore on, A and B again, never a move of the other phase."""
+def rearrange_then_restore_frames() -> torch.Tensor:
+    """Top-view segmentations (6, 12, 12) of a rearrange-then-restore episode: distractor D (3)
+    off B's goal, A (1) and B (2) to their goals, then A and B back."""
     a, b, d = 1, 2, 3
     frames = torch.zeros(6, 12, 12, dtype=torch.long)
     frames[0, 0:2, 0:2], frames[0, 0:2, 5:7], frames[0, 8:10, 8:10] = a, b, d  # start; D on B's goal
@@ -139,6 +139,15 @@ def test_the_unordered_next_moves_stop_at_a_new_phase_and_skip_an_occupied_landi
     frames[5] = frames[4]
     frames[5][frames[5] == b] = 0
     frames[5, 0:2, 5:7] = b  # B back
+    return frames
+
+
+def test_the_unordered_next_moves_stop_at_a_new_phase_and_skip_an_occupied_landing():
+    """Rearrange then restore: A, B to their goals (B's goal held by distractor D, moved first),
+    then A and B back. From the start D and A may go next (B's goal is taken); after D, A and B;
+    from the restore on, A and B again, never a move of the other phase."""
+    a, b, d = 1, 2, 3
+    frames = rearrange_then_restore_frames()
     table = {a: {}, b: {}, d: {}}
     assert sorted(unordered_next_moves(frames, 0, table, 2)) == [a, d]
     after_d = unordered_next_moves(frames, 1, table, 2)
@@ -154,6 +163,82 @@ def test_the_unordered_next_moves_stop_at_a_new_phase_and_skip_an_occupied_landi
     shelf[shelf == 0] = c
     assert (frames[0, 10:12, 0:2] == c).all() and (frames[2, 10:12, 0:2] == a).all()
     assert sorted(unordered_next_moves(frames, 0, {**table, c: {}}, 2)) == [a, d]
+
+
+def test_phases_split_where_an_object_moves_again_and_each_frame_knows_the_steps_around_it():
+    frames = rearrange_then_restore_frames()
+    moved = moves_by_step(frames, {1: {}, 2: {}, 3: {}}, 2)
+    assert moved == [[3], [1], [2], [1], [2]]
+    phases = move_phases(moved)
+    assert phases == [0, 0, 0, 1, 1]
+    assert move_phases([[1], [1], [1], [2]]) == [0, 1, 2, 2]  # one object moved on and on: a phase a step
+    # (into x_f, out of x_f), clipped to "first" / "later": x_3 has every object placed, the restore next
+    assert [frame_phases(phases, f) for f in range(6)] == [(0, 0), (0, 0), (0, 0), (0, 1), (1, 1), (1, 1)]
+    assert frame_phases([0, 1, 2], 3) == (1, 1) and frame_phases([], 0) == (0, 0)
+
+
+def test_the_phase_progress_trains_on_the_demonstrated_phases_and_the_closed_loop_latches_its_own(dataset):
+    """`grounding.progress="phase"`: the context reads (drawn any, phase), never the count, so a
+    count beyond the training chains changes nothing; the module learns the next step's phase;
+    in the closed loop a predicted later phase holds from the next changed scene on."""
+    from agents.policy import CoTDiffusionPolicy
+
+    torch.manual_seed(0)
+    policy = CoTDiffusionPolicy(tiny(dataset, **{"grounding.progress": "phase", "inference.count_reached_only": True}))
+    g = policy.alignment.grounding
+    assert policy.stage_fields("align")["episode"] and policy.stage_fields("planner")["episode"]
+    assert "episode" not in CoTDiffusionPolicy(tiny(dataset)).stage_fields("planner")
+    batch = collate([dataset[i] for i in range(len(dataset))])
+    t = {k: batch[k] for k in KEYS}
+    loss, info = policy.alignment.grounding_loss(batch, t)
+    assert 0 <= info["phase_acc"] <= 1 and info["phase_loss"] > 0
+    loss.backward()
+    assert g.phase_out[0].weight.grad.abs().sum() > 0
+    with pytest.raises(KeyError, match="progress='phase' needs the batch's 'episode_seg'"):
+        policy.alignment.grounding_loss({k: v for k, v in batch.items() if k != "episode_seg"}, t)
+    # pick-in-order moves its object at every step: each step is a phase of its own, so x_f came
+    # by a later phase's step from f = 2 on
+    phase = policy.demonstrated_phase(batch, batch["step"] - 1)
+    assert torch.equal(phase, (batch["step"] - 1 >= 2).long())
+    with torch.no_grad():
+        x0, x = batch["x0"][:2], batch["x_prev"][:2]
+        slots = prompt_slots(list(batch["prompt"][:2]), g.cfg)
+        five, fifty = (g.eval()(x0, x, torch.full((2,), n), slots, phase=torch.ones(2, dtype=torch.long))
+                       for n in (5, 50))
+        assert torch.equal(five["done"], fifty["done"]) and five["phase"].shape == (2,)
+        with pytest.raises(ValueError, match="needs each sample's phase"):
+            g(x0, x, torch.zeros(2), slots)
+    # eval.subgoal_quality conditions the planner on the demonstrated phase, as its training did
+    from eval.subgoal_quality import sample_condition
+
+    third = dataset[2]
+    assert int(third["step"]) == 3
+    spatial = sample_condition(policy, third)[3]
+    as_trained, _ = policy.grounding_maps(third["x0"][None], third["x_prev"][None], torch.tensor([2]),
+                                          [third["prompt"]], phase=torch.tensor([1]))
+    first_phase, _ = policy.grounding_maps(third["x0"][None], third["x_prev"][None], torch.tensor([2]),
+                                           [third["prompt"]], phase=torch.tensor([0]))
+    assert torch.allclose(spatial, as_trained) and not torch.allclose(spatial, first_phase)
+    # the closed loop: the phase predicted at one scene is the context's once the scene has changed
+    policy.low_level.normalizer.fit(dataset.actions())
+    original = g.forward
+
+    def later(*args, **kwargs):  # every scene says: the next step is in a later phase
+        out = original(*args, **kwargs)
+        out["phase"], out["done"] = torch.full_like(out["done"], 5.0), torch.full_like(out["done"], -5.0)
+        return out
+
+    g.forward = later
+    sample = dataset[0]
+    obs = {"rgb": sample["x0"], "segmentation": sample["seg0"], "end_effector": int(sample["end_effector"]),
+           "objects": sample["objects"]}
+    moved = dict(obs, rgb=sample["x_cur"], segmentation=sample["seg_cur"])
+    policy.reset(sample["prompt"], obs)
+    phases = []
+    for o in (obs, obs, moved, moved, obs):
+        assert policy.act(o) is not None
+        phases.append(policy.last_info["phase"])
+    assert phases == [0, 0, 1, 1, 1]
 
 
 def test_any_unplaced_source_reads_the_episode_and_the_planner_reads_the_demonstrated_source(dataset):
@@ -298,14 +383,15 @@ def test_the_grounding_benchmark_prints_held_out_hit_rates(dataset, tmp_path, ca
     from agents.policy import CoTDiffusionPolicy
 
     policy = CoTDiffusionPolicy(tiny(dataset, **{"grounding.destination_from_source": True,
-                                                 "grounding.source_any_unplaced": True}))
+                                                 "grounding.source_any_unplaced": True,
+                                                 "grounding.progress": "phase"}))
     policy.save_pretrained(tmp_path / "policy")
     results = bench.main(["grounding", "--run", str(tmp_path / "policy"), "--data", str(dataset.files[0].path)])
     (summary,) = results.values()
     assert summary["samples"] == len(dataset) and 0 <= summary["source_hit"] <= 1 and 0 < summary["source_chance"] < 1
-    assert 0 <= summary["source_demo_hit"] <= summary["source_hit"]
+    assert 0 <= summary["source_demo_hit"] <= summary["source_hit"] and 0 <= summary["phase_acc"] <= 1
     printed = capsys.readouterr().out
-    assert "PickInOrderThenRestore-v1" in printed and "the demonstrated object" in printed
+    assert "PickInOrderThenRestore-v1" in printed and "the demonstrated object" in printed and "(phase:" in printed
     # the benchmark reads the destination from the predicted source, training from the demonstrated one
     batch = collate([dataset[i] for i in range(4)])
     with torch.no_grad():
