@@ -194,6 +194,9 @@ def episode_frame_phases(batch: Mapping[str, Any], frames: Sequence[int], top_vi
     """`grounding.progress="phase"`: (phase of the step into each frame, phase of the step from
     it) (`grounding.frame_phases`) for the `frames` of `streams` stream-major copies of the
     batch's samples, from each sample's keyframe segmentations (`episode_seg`)."""
+    if "episode_seg" not in batch:
+        raise KeyError("grounding.progress='phase' needs the batch's 'episode_seg' (the segmentations of all the "
+                       "episode's keyframes: KeyframeDataset.with_fields(episode=True))")
     episodes, tables = list(batch["episode_seg"]), list(batch["objects"])
     phases = [move_phases(moves_by_step(e[:, top_view], table, min_pixels)) for e, table in zip(episodes, tables)]
     pairs = [frame_phases(phases[row % len(phases)], int(f)) for row, f in enumerate(frames)]
@@ -324,10 +327,9 @@ class AlignmentModel(nn.Module):
         valid &= torch.cat([torch.ones_like(t["is_last"]), ~t["is_last"]])
         subgoals = torch.cat([t["step"] - 1, t["step"]])
         hint = source & valid[:, None, None] if teacher_forced else None
-        for option, on in (("source_any_unplaced", g.cfg.source_any_unplaced), ("progress='phase'", g.cfg.progress == "phase")):
-            if on and "episode_seg" not in batch:
-                raise KeyError(f"grounding.{option} needs the batch's 'episode_seg' (the segmentations of all "
-                               "the episode's keyframes: KeyframeDataset.with_fields(episode=True))")
+        if g.cfg.source_any_unplaced and "episode_seg" not in batch:
+            raise KeyError("grounding.source_any_unplaced needs the batch's 'episode_seg' (the segmentations of all "
+                           "the episode's keyframes: KeyframeDataset.with_fields(episode=True))")
         phase = next_phase = None
         if g.cfg.progress == "phase":
             phase, next_phase = episode_frame_phases(batch, subgoals.tolist(), v, g.cfg.min_changed_pixels,

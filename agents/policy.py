@@ -204,9 +204,6 @@ class CoTDiffusionPolicy(nn.Module):
         g = self.cfg.grounding
         if g.progress != "phase":
             return None
-        if "episode_seg" not in batch:
-            raise KeyError("grounding.progress='phase' needs the batch's 'episode_seg' (the segmentations of all the "
-                           "episode's keyframes)")
         phase, _ = episode_frame_phases(batch, torch.as_tensor(frames).tolist(), g.top_view_index,
                                         g.min_changed_pixels, streams=1, device=self.device)
         return phase
