@@ -675,7 +675,10 @@ class LowLevelConfig(ConfigBase):
       `failed_pick_radius_m` (when acting): no pick is proposed within this many metres of a pick
       that failed on the scene as it is (a primitive that moved nothing: the agents keep the
       list, `agents.low_level.FailedPicks`), so a retry takes the maps' next-best pick instead of
-      repeating the failed one (0: off);
+      repeating the failed one (0: off); `test_flips` (when acting): the pick and place maps are
+      averaged over the scene's four mirror images (the mirrors `flip_augment` trains on;
+      `agents.mirrors`), four times the maps' cost; `turn_test_flips` the same for the turn's
+      matching scores;
     - "cross-attention" (§E.2: a ViT on each image, observation tokens querying subgoal tokens;
       `patch_size`, `dim`, `heads`, `encoder_layers`, `fusion_blocks`);
     - "conv-keypoints" (early fusion through a CNN of `conv_channels`, read out as `keypoints`
@@ -714,6 +717,8 @@ class LowLevelConfig(ConfigBase):
     turn_in_place_augment: float = 0.0
     reverse_check: bool = False  # as checkpoints saved before it existed; cpu-small checks
     failed_pick_radius_m: float = 0.0  # as checkpoints saved before it existed; the CPU presets retry elsewhere
+    test_flips: bool = False
+    turn_test_flips: bool = False
     num_views: int = 2
     image_size: int = 128
     patch_size: int = 16

@@ -38,6 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from agents.mirrors import MIRRORS, mirrored, mirrored_pixels
 from cotd_maniskill.residual import rgb_changed
 
 
@@ -211,6 +212,8 @@ class MapTurn(RotatedCropTurn):
                          in_place_px=cfg.turn_in_place_m / maps.image_grid.metres_per_pixel())
         self.augment = cfg.turn_augment
         self.read_offset = math.radians(cfg.turn_read_offset_deg)
+        self.test_flips = cfg.turn_test_flips
+        self.image_size = cfg.image_size
         self.image_pixels = maps.image_pixels
 
     def logits(self, out, pick_rc: torch.Tensor, place_rc: torch.Tensor, goal_turn: torch.Tensor | None = None):
@@ -235,7 +238,24 @@ class MapTurn(RotatedCropTurn):
         With `read_offset` the subgoal's crop is turned by it too and the turn read less it: then
         no candidate meets an unresampled crop (bilinear resampling blurs every turned crop but the
         unturned one, which otherwise favours reading no turn at all)."""
-        if not self.read_offset:
-            return self.bins.angle(refined_bin(self.logits(out, pick_rc, place_rc)))
         offset = torch.full((pick_rc.shape[0],), self.read_offset, device=pick_rc.device)
-        return wrap_angle(self.bins.angle(refined_bin(self.logits(out, pick_rc, place_rc, offset))) - offset)
+        if self.test_flips:
+            logits = self.mirror_averaged_logits(out, pick_rc, place_rc, offset)
+        else:
+            logits = self.logits(out, pick_rc, place_rc, offset if self.read_offset else None)
+        return wrap_angle(self.bins.angle(refined_bin(logits)) - offset)
+
+    def mirror_averaged_logits(self, out, pick_rc: torch.Tensor, place_rc: torch.Tensor, offset: torch.Tensor):
+        """Turn log-probabilities (B, K) averaged over the scene's four mirror images
+        (`cfg.turn_test_flips`; `agents.mirrors`, as `cfg.test_flips` averages the maps): a mirror about one
+        axis reverses the sense of a turn, so its bin k is the scene's bin -k, and its subgoal crop
+        is turned by -offset for the offset to mean the same turn."""
+        k, size = self.bins.bins, self.image_size
+        pick_px, place_px = self.image_pixels(pick_rc), self.image_pixels(place_rc)
+        logps = []
+        for dims in MIRRORS:
+            sense = -1 if len(dims) == 1 else 1
+            logits = self(mirrored(out.obs_top, dims), mirrored(out.goal_top, dims), mirrored_pixels(pick_px, dims, size),
+                          mirrored_pixels(place_px, dims, size), sense * offset)
+            logps.append(logits.log_softmax(dim=1)[:, (sense * torch.arange(k, device=logits.device)) % k])
+        return torch.stack(logps).mean(dim=0)

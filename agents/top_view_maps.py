@@ -37,6 +37,7 @@ from torch import nn
 
 from agents.config import LowLevelConfig
 from agents.low_level_encoders import check_end_effector, check_images
+from agents.mirrors import MIRRORS, mirrored, mirrored_pixels
 from agents.rotated_crops import crop_pixels, rotated_crops, wrap_angle
 from cotd_maniskill.top_view import pixel_to_table, table_to_pixel, workspace_pixel_mask
 from cotd_maniskill.workspace import Workspace
@@ -456,13 +457,42 @@ class TopViewMaps(nn.Module):
     def forward(self, obs_rgb, goal_rgb, end_effector, pick_rc: torch.Tensor | None = None,
                 failed_picks: torch.Tensor | None = None) -> MapOutput:
         """The maps; the place stream is given `pick_rc` (teacher forcing) or the predicted pick,
-        the best away from `failed_picks` (`without_failed_picks`)."""
+        the best away from `failed_picks` (`without_failed_picks`). With `cfg.test_flips`, when
+        not training, both maps are the mean log-probabilities over the scene's four mirror images
+        (`mirror_averaged`); the features stay those of the scene as it is."""
+        if self.cfg.test_flips and self.goal_is_image and not self.training:
+            return self.mirror_averaged(obs_rgb, goal_rgb, end_effector, pick_rc, failed_picks)
         features = self.encode(obs_rgb, goal_rgb, end_effector)
         pick_logits = self.without_failed_picks(self._masked(self.pick(features)[:, 0]), failed_picks)
         if pick_rc is None:
             pick_rc = refined_argmax(pick_logits)
         return MapOutput(features, pick_logits, pick_rc, self.place_logits(features, pick_rc), self.top_view(obs_rgb),
                          self.top_view(goal_rgb) if self.goal_is_image else None)
+
+    def mirror_averaged(self, obs_rgb, goal_rgb, end_effector, pick_rc=None, failed_picks=None) -> MapOutput:
+        """`forward` with test-time mirroring: the scene mirrored about each of the workspace's
+        axes, both and neither (the mirrors `random_flips` trains on, `MIRRORS`), read in one
+        batch; each map is brought back to the scene's frame and the four log-softmaxes averaged,
+        so a pick or place only one mirror image's reading favours is outvoted by the others. The
+        place stream of each mirror image is given the pick mirrored the same way."""
+        b, n = obs_rgb.shape[0], len(MIRRORS)
+        obs_m = torch.cat([mirrored(obs_rgb, dims) for dims in MIRRORS])
+        goal_m = torch.cat([mirrored(goal_rgb, dims) for dims in MIRRORS])
+        end_effector = check_end_effector(end_effector.to(obs_rgb.device), b, self.cfg.num_end_effectors)
+        features_m = self.encode(obs_m, goal_m, end_effector.repeat(n))
+
+        def averaged(logits_m):  # (n B, H, W) in the mirrored frames -> (B, H, W) mean log-probabilities
+            parts = [mirrored(part, dims) for part, dims in zip(logits_m.split(b), MIRRORS)]
+            logp = torch.stack([part.flatten(1).log_softmax(dim=-1) for part in parts]).mean(dim=0)
+            return self._masked(logp.view(b, self.map_size, self.map_size))
+
+        pick_logits = self.without_failed_picks(averaged(self.pick(features_m)[:, 0]), failed_picks)
+        if pick_rc is None:
+            pick_rc = refined_argmax(pick_logits)
+        pick_rc_m = torch.cat([mirrored_pixels(pick_rc, dims, self.map_size) for dims in MIRRORS])
+        place_logits = averaged(self.place_logits(features_m, pick_rc_m))
+        return MapOutput(features_m[:b], pick_logits, pick_rc, place_logits, self.top_view(obs_rgb),
+                         self.top_view(goal_rgb))
 
     def reverse_checked(self, obs_rgb, goal_rgb, end_effector, out: MapOutput, place_rc: torch.Tensor):
         """(pick_rc, place_rc): the maps' pick and place, or the two swapped where the pick map read

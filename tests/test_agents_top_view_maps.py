@@ -283,6 +283,35 @@ def test_random_flips_mirror_the_images_and_the_primitive_alike():
     assert torch.allclose(turn(f_action).abs(), turn(action).abs(), atol=1e-5)
 
 
+@pytest.mark.parametrize("head", ["gcbc+rotated-crops", "gcbc+rotated-crops+reverse-check"])
+def test_test_flips_make_the_reading_mirror_equivariant(head):
+    """With `test_flips` and `turn_test_flips` the maps and the turn are averaged over the scene's four mirror images,
+    so a mirrored scene is read as the mirror of the scene's reading: pick and place mirrored
+    about the workspace's axis, the turn reversed. Without, an untrained head is not. (`dp`
+    reads the same maps, but samples its action from the scene's own features.)"""
+    from agents.top_view_maps import TopViewGrid
+
+    g = torch.Generator().manual_seed(5)
+    obs = torch.randint(0, 256, (6, 2, 3, 32, 32), dtype=torch.uint8, generator=g)
+    goal = torch.randint(0, 256, (6, 2, 3, 32, 32), dtype=torch.uint8, generator=g)
+    ee = torch.zeros(6, dtype=torch.long)
+    cy = float(TopViewGrid(config("gcbc")).workspace.center[1])
+    pick_errors = {}
+    for test_flips in (True, False):
+        torch.manual_seed(0)
+        policy = LowLevelPolicy(config(head, test_flips=test_flips, turn_test_flips=test_flips)).eval()
+        policy.normalizer.fit(torch.tensor([[-0.3, -0.3, -3.0, -0.3, -0.3, -3.0], [0.3, 0.3, 3.0, 0.3, 0.3, 3.0]]))
+        act = lambda o, gl: policy.act(o, gl, ee, generator=torch.Generator().manual_seed(0))  # noqa: E731
+        action, mirror = act(obs, goal), act(obs.flip(-1), goal.flip(-1))  # columns flipped: y -> 2 cy - y
+        expected = action.clone()
+        expected[:, [1, 4]] = 2 * cy - action[:, [1, 4]]
+        pick_errors[test_flips] = (mirror[:, [0, 1, 3, 4]] - expected[:, [0, 1, 3, 4]]).abs().max().item()
+        if test_flips:
+            turn = lambda a: torch.remainder(a[:, 5] - a[:, 2] + math.pi, 2 * math.pi) - math.pi  # noqa: E731
+            assert torch.allclose(turn(mirror), -turn(action), atol=1e-3)
+    assert pick_errors[True] < 1e-4 < pick_errors[False], pick_errors
+
+
 def test_random_reversals_play_pick_and_place_backwards_and_keep_pushes():
     from agents.top_view_maps import random_reversals
 
