@@ -717,7 +717,7 @@ class LowLevelConfig(ConfigBase):
     turn_in_place_augment: float = 0.0
     reverse_check: bool = False  # as checkpoints saved before it existed; cpu-small checks
     failed_pick_radius_m: float = 0.0  # as checkpoints saved before it existed; the CPU presets retry elsewhere
-    test_flips: bool = False
+    test_flips: bool = False  # as checkpoints saved before it existed; cpu-small reads over mirrors
     turn_test_flips: bool = False
     num_views: int = 2
     image_size: int = 128
@@ -992,8 +992,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         ),
         "low_level": dict(
             encoder="top-view-maps", map_channels=(16, 32, 64), turn="rotated-crops", turn_centre="changed-centroid",
-            object_colour_augment=0.5, reverse_check=True, failed_pick_radius_m=0.02,
-            patch_size=8, dim=128, encoder_layers=2, heads=4, fusion_blocks=2,
+            object_colour_augment=0.5, reverse_check=True, failed_pick_radius_m=0.02, test_flips=True,
+            turn_test_flips=True, patch_size=8, dim=128, encoder_layers=2, heads=4, fusion_blocks=2,
             mlp_hidden=256, dp_hidden=256, dp_layers=4, dp_prediction_type="sample", dp_condition_noise_px=0.5,
             optim=dict(lr=1e-3, warmup_steps=50, total_steps=600, batch_size=16),
         ),

@@ -460,7 +460,7 @@ class TopViewMaps(nn.Module):
         the best away from `failed_picks` (`without_failed_picks`). With `cfg.test_flips`, when
         not training, both maps are the mean log-probabilities over the scene's four mirror images
         (`mirror_averaged`); the features stay those of the scene as it is."""
-        if self.cfg.test_flips and self.goal_is_image and not self.training:
+        if self.cfg.test_flips and not self.training:
             return self.mirror_averaged(obs_rgb, goal_rgb, end_effector, pick_rc, failed_picks)
         features = self.encode(obs_rgb, goal_rgb, end_effector)
         pick_logits = self.without_failed_picks(self._masked(self.pick(features)[:, 0]), failed_picks)
@@ -547,12 +547,15 @@ class ConditionedTopViewMaps(TopViewMaps):
     """The same maps with a vector for a goal: the U-Net reads the top view of x alone, and its
     features are modulated per channel by the condition c (FiLM: F (1 + gamma(c)) + beta(c),
     zero-initialised), e.g. an end-to-end policy's action query (`agents.baselines.vima`,
-    `vima.action_decoder="maps"`). Its config must turn flips, reversals and recolourings off:
-    the condition could not follow them."""
+    `vima.action_decoder="maps"`). Its config must turn flips, reversals and recolourings off
+    (and `test_flips`): the condition could not follow them."""
 
     goal_is_image = False
 
     def __init__(self, cfg: LowLevelConfig, cond_dim: int):
+        if cfg.test_flips:
+            raise ValueError("low_level.test_flips mirrors the scene, which a vector condition cannot follow: "
+                             "set it false for maps conditioned on a vector")
         super().__init__(cfg, image_planes=3)
         self.film = nn.Linear(cond_dim, 2 * self.channels)
         nn.init.zeros_(self.film.weight)

@@ -448,15 +448,16 @@ def test_reverse_check_swaps_a_pick_and_place_the_backward_reading_disagrees_wit
     assert torch.equal(pick_rc[1], out.pick_rc[1]) and torch.equal(place_rc[1], place[1])
 
 
-def test_cpu_small_recolours_objects_and_checks_reversals_and_older_checkpoints_load_as_before():
+def test_cpu_small_recolours_objects_checks_reversals_reads_mirrors_and_older_checkpoints_load_as_before():
     cfg = LowLevelConfig.from_preset("cpu-small")
-    assert (cfg.object_colour_augment, cfg.reverse_check) == (0.5, True)
+    assert (cfg.object_colour_augment, cfg.reverse_check, cfg.test_flips, cfg.turn_test_flips) == (0.5, True, True, True)
     saved = cfg.to_dict()
-    for key in ("object_colour_augment", "stack_augment", "turn_in_place_augment", "reverse_check"):
+    for key in ("object_colour_augment", "stack_augment", "turn_in_place_augment", "reverse_check", "test_flips",
+                "turn_test_flips"):
         saved.pop(key)  # a checkpoint saved before the fields existed
     older = LowLevelConfig.from_dict(saved)
     assert (older.object_colour_augment, older.stack_augment, older.turn_in_place_augment,
-            older.reverse_check) == (0.0, 0.0, 0.0, False)
+            older.reverse_check, older.test_flips, older.turn_test_flips) == (0.0, 0.0, 0.0, False, False, False)
 
 
 def test_random_colours_recolour_observation_and_subgoal_alike():

@@ -247,7 +247,8 @@ class VIMAPolicy(CoTDiffusionPolicy):
         if cfg.vima.action_decoder == "maps":  # the low-level head's maps, conditioned on the query
             # no subgoal image to match the turn against: the turn is read as bins
             maps_cfg = replace(cfg.low_level, flip_augment=False, reverse_augment=False, colour_augment=False,
-                               object_colour_augment=0.0, stack_augment=0.0, turn_in_place_augment=0.0, turn="bins")
+                               object_colour_augment=0.0, stack_augment=0.0, turn_in_place_augment=0.0, turn="bins",
+                               test_flips=False, turn_test_flips=False)
             self.action_maps = MapGCBC(maps_cfg, ConditionedTopViewMaps(maps_cfg, cfg.vima.embed_dim))
 
     @property
