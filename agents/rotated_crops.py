@@ -247,15 +247,15 @@ class MapTurn(RotatedCropTurn):
 
     def mirror_averaged_logits(self, out, pick_rc: torch.Tensor, place_rc: torch.Tensor, offset: torch.Tensor):
         """Turn log-probabilities (B, K) averaged over the scene's four mirror images
-        (`cfg.turn_test_flips`; `agents.mirrors`, as `cfg.test_flips` averages the maps): a mirror about one
-        axis reverses the sense of a turn, so its bin k is the scene's bin -k, and its subgoal crop
-        is turned by -offset for the offset to mean the same turn."""
+        (`cfg.turn_test_flips`; `agents.mirrors`, as `cfg.test_flips` averages the maps): a mirror
+        about one axis reverses the sense of a turn, so its bin k is the scene's bin -k, and its
+        subgoal crop is turned by -offset for the offset to mean the same turn."""
         k, size = self.bins.bins, self.image_size
         pick_px, place_px = self.image_pixels(pick_rc), self.image_pixels(place_rc)
         logps = []
         for dims in MIRRORS:
             sense = -1 if len(dims) == 1 else 1
-            logits = self(mirrored(out.obs_top, dims), mirrored(out.goal_top, dims), mirrored_pixels(pick_px, dims, size),
-                          mirrored_pixels(place_px, dims, size), sense * offset)
+            logits = self(mirrored(out.obs_top, dims), mirrored(out.goal_top, dims),
+                          mirrored_pixels(pick_px, dims, size), mirrored_pixels(place_px, dims, size), sense * offset)
             logps.append(logits.log_softmax(dim=1)[:, (sense * torch.arange(k, device=logits.device)) % k])
         return torch.stack(logps).mean(dim=0)

@@ -450,7 +450,8 @@ def test_reverse_check_swaps_a_pick_and_place_the_backward_reading_disagrees_wit
 
 def test_cpu_small_recolours_objects_checks_reversals_reads_mirrors_and_older_checkpoints_load_as_before():
     cfg = LowLevelConfig.from_preset("cpu-small")
-    assert (cfg.object_colour_augment, cfg.reverse_check, cfg.test_flips, cfg.turn_test_flips) == (0.5, True, True, True)
+    options = (cfg.object_colour_augment, cfg.reverse_check, cfg.test_flips, cfg.turn_test_flips)
+    assert options == (0.5, True, True, True)
     saved = cfg.to_dict()
     for key in ("object_colour_augment", "stack_augment", "turn_in_place_augment", "reverse_check", "test_flips",
                 "turn_test_flips"):
