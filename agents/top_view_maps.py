@@ -458,41 +458,33 @@ class TopViewMaps(nn.Module):
                 failed_picks: torch.Tensor | None = None) -> MapOutput:
         """The maps; the place stream is given `pick_rc` (teacher forcing) or the predicted pick,
         the best away from `failed_picks` (`without_failed_picks`). With `cfg.test_flips`, when
-        not training, both maps are the mean log-probabilities over the scene's four mirror images
-        (`mirror_averaged`); the features stay those of the scene as it is."""
-        if self.cfg.test_flips and not self.training:
-            return self.mirror_averaged(obs_rgb, goal_rgb, end_effector, pick_rc, failed_picks)
-        features = self.encode(obs_rgb, goal_rgb, end_effector)
-        pick_logits = self.without_failed_picks(self._masked(self.pick(features)[:, 0]), failed_picks)
+        not training, the scene is read with its mirror images about the workspace's axes (the
+        mirrors `random_flips` trains on, `MIRRORS`) in one batch, the place stream of each given
+        the pick mirrored the same way, and each map is the mean of the readings' log-softmaxes
+        brought back to the scene's frame (`mirror_mean`): a pick or place only one mirror image's
+        reading favours is outvoted by the others. The features are those of the scene as it is."""
+        mirrors = MIRRORS if self.cfg.test_flips and not self.training else ((),)
+        b, n = obs_rgb.shape[0], len(mirrors)
+        obs_m = torch.cat([mirrored(obs_rgb, dims) for dims in mirrors])
+        goal_m = torch.cat([mirrored(goal_rgb, dims) for dims in mirrors])
+        end_effector = check_end_effector(end_effector.to(obs_rgb.device), b, self.cfg.num_end_effectors)
+        features = self.encode(obs_m, goal_m, end_effector.repeat(n))
+        pick_logits = self.without_failed_picks(self.mirror_mean(self.pick(features)[:, 0], mirrors), failed_picks)
         if pick_rc is None:
             pick_rc = refined_argmax(pick_logits)
-        return MapOutput(features, pick_logits, pick_rc, self.place_logits(features, pick_rc), self.top_view(obs_rgb),
+        pick_rc_m = torch.cat([mirrored_pixels(pick_rc, dims, self.map_size) for dims in mirrors])
+        place_logits = self.mirror_mean(self.place_logits(features, pick_rc_m), mirrors)
+        return MapOutput(features[:b], pick_logits, pick_rc, place_logits, self.top_view(obs_rgb),
                          self.top_view(goal_rgb) if self.goal_is_image else None)
 
-    def mirror_averaged(self, obs_rgb, goal_rgb, end_effector, pick_rc=None, failed_picks=None) -> MapOutput:
-        """`forward` with test-time mirroring: the scene mirrored about each of the workspace's
-        axes, both and neither (the mirrors `random_flips` trains on, `MIRRORS`), read in one
-        batch; each map is brought back to the scene's frame and the four log-softmaxes averaged,
-        so a pick or place only one mirror image's reading favours is outvoted by the others. The
-        place stream of each mirror image is given the pick mirrored the same way."""
-        b, n = obs_rgb.shape[0], len(MIRRORS)
-        obs_m = torch.cat([mirrored(obs_rgb, dims) for dims in MIRRORS])
-        goal_m = torch.cat([mirrored(goal_rgb, dims) for dims in MIRRORS])
-        end_effector = check_end_effector(end_effector.to(obs_rgb.device), b, self.cfg.num_end_effectors)
-        features_m = self.encode(obs_m, goal_m, end_effector.repeat(n))
-
-        def averaged(logits_m):  # (n B, H, W) in the mirrored frames -> (B, H, W) mean log-probabilities
-            parts = [mirrored(part, dims) for part, dims in zip(logits_m.split(b), MIRRORS)]
-            logp = torch.stack([part.flatten(1).log_softmax(dim=-1) for part in parts]).mean(dim=0)
-            return self._masked(logp.view(b, self.map_size, self.map_size))
-
-        pick_logits = self.without_failed_picks(averaged(self.pick(features_m)[:, 0]), failed_picks)
-        if pick_rc is None:
-            pick_rc = refined_argmax(pick_logits)
-        pick_rc_m = torch.cat([mirrored_pixels(pick_rc, dims, self.map_size) for dims in MIRRORS])
-        place_logits = averaged(self.place_logits(features_m, pick_rc_m))
-        return MapOutput(features_m[:b], pick_logits, pick_rc, place_logits, self.top_view(obs_rgb),
-                         self.top_view(goal_rgb))
+    def mirror_mean(self, logits_m: torch.Tensor, mirrors: tuple[tuple[int, ...], ...]) -> torch.Tensor:
+        """Maps (n B, H, W) read on the `mirrors` of a batch -> (B, H, W) in its frame, masked: the
+        one reading as it is, or the mean of the readings' log-softmaxes, each flipped back."""
+        if len(mirrors) == 1:
+            return self._masked(logits_m)
+        parts = [mirrored(part, dims) for part, dims in zip(logits_m.split(logits_m.shape[0] // len(mirrors)), mirrors)]
+        logp = torch.stack([part.flatten(1).log_softmax(dim=-1) for part in parts]).mean(dim=0)
+        return self._masked(logp.view_as(parts[0]))
 
     def reverse_checked(self, obs_rgb, goal_rgb, end_effector, out: MapOutput, place_rc: torch.Tensor):
         """(pick_rc, place_rc): the maps' pick and place, or the two swapped where the pick map read
