@@ -285,9 +285,9 @@ def test_random_flips_mirror_the_images_and_the_primitive_alike():
 
 @pytest.mark.parametrize("head", ["gcbc+rotated-crops", "gcbc+rotated-crops+reverse-check"])
 def test_test_flips_make_the_reading_mirror_equivariant(head):
-    """With `test_flips` and `turn_test_flips` the maps and the turn are averaged over the scene's four mirror images,
-    so a mirrored scene is read as the mirror of the scene's reading: pick and place mirrored
-    about the workspace's axis, the turn reversed. Without, an untrained head is not. (`dp`
+    """With `test_flips` and `turn_test_flips` the maps and the turn are averaged over the scene's
+    four mirror images, so a mirrored scene is read as the mirror of the scene's reading: pick and
+    place mirrored about the workspace's axis, the turn reversed. Without, an untrained head is not. (`dp`
     reads the same maps, but samples its action from the scene's own features.)"""
     from agents.top_view_maps import TopViewGrid
 
