@@ -137,3 +137,4 @@ def make_task():
     yield make
     for env in envs:
         env.close()
+

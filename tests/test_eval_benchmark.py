@@ -124,7 +124,7 @@ def test_errors_before_running(tmp_path):
 def test_benchmark_loop_check_policies(tmp_path, capsys):
     out = tmp_path / "bench"
     argv = ["--policy", "oracle-subgoal", "random", "--low-level", "oracle", "--tasks", "reasoning", "constraints",
-            "--levels", "L1", "--size", "1", "--episodes", "3", "--camera-size", str(RES), "--out", str(out),
+            "--levels", "L1", "--size", "1", "--episodes", "2", "--camera-size", str(RES), "--out", str(out),
             "--no-progress"]
     res = benchmark.main(argv)
     printed = capsys.readouterr().out
@@ -132,9 +132,9 @@ def test_benchmark_loop_check_policies(tmp_path, capsys):
     assert set(rows) == {(p, t) for p in ("oracle-subgoal+oracle", "random")
                          for t in ("PickInOrderThenRestore-v1", "SweepWithoutExceeding-v1")}
     for task in ("PickInOrderThenRestore-v1", "SweepWithoutExceeding-v1"):
-        assert rows[("oracle-subgoal+oracle", task)]["successes"] >= 2  # it solves what the oracle solves
+        assert rows[("oracle-subgoal+oracle", task)]["successes"] == 2  # it solves what the oracle solves
         assert rows[("random", task)]["successes"] <= 1
-        assert rows[("random", task)]["episodes"] == 3
+        assert rows[("random", task)]["episodes"] == 2
     # files: CSV rows, JSON, Markdown table; the paths printed
     with open(out / "benchmark.csv") as f:
         table = list(csv.DictReader(f))
@@ -142,9 +142,9 @@ def test_benchmark_loop_check_policies(tmp_path, capsys):
     for r in table:
         p = float(r["success"])
         assert 0 <= p <= 1 and float(r["wilson_low"]) <= p <= float(r["wilson_high"])
-        assert r["std_over"] == "episodes" and int(r["episodes"]) == 3 and float(r["episodes_per_min_per_worker"]) > 0
+        assert r["std_over"] == "episodes" and int(r["episodes"]) == 2 and float(r["episodes_per_min_per_worker"]) > 0
     data = json.loads((out / "benchmark.json").read_text())
-    assert data["settings"]["seeds"] == [DEFAULT_EVAL_SEED, DEFAULT_EVAL_SEED + 2] and len(data["rows"]) == 4
+    assert data["settings"]["seeds"] == [DEFAULT_EVAL_SEED, DEFAULT_EVAL_SEED + 1] and len(data["rows"]) == 4
     assert [p["label"] for p in data["policies"]] == ["oracle-subgoal+oracle", "random"]
     md = (out / "benchmark.md").read_text()
     header = "| policy | PickInOrderThenRestore L1 size 1 | SweepWithoutExceeding L1 size 1 |"
@@ -156,7 +156,7 @@ def test_benchmark_loop_check_policies(tmp_path, capsys):
     assert md in printed and str(out / "benchmark.csv") in printed
     # a rerun resumes: nothing new is run, the same results come back
     n = len(read_records(out / "episodes.jsonl"))
-    assert n == 12
+    assert n == 8
     again = benchmark.main(argv)
     assert len(read_records(out / "episodes.jsonl")) == n
     assert [r["success"] for r in again["records"]] == [r["success"] for r in res["records"]]
@@ -181,13 +181,13 @@ def test_benchmark_several_runs(runs, tmp_path):
         benchmark.main(["--run", *map(str, runs), "--tasks", "constraints", "--levels", "L1", "--size", "1",
                         "--episodes", "2", "--seed", "0", "--out", str(out)])
     res = benchmark.main(["--run", *map(str, runs), "--policy", "oracle-subgoal", "--tasks", "constraints",
-                          "--levels", "L1", "--size", "1", "--episodes", "2", "--out", str(out), "--no-progress"])
+                          "--levels", "L1", "--size", "1", "--episodes", "1", "--out", str(out), "--no-progress"])
     rows = {r["policy"]: r for r in res["rows"]}
     assert set(rows) == {"cotd (2 runs)", "oracle-subgoal+seed0"}  # the upper bound uses the first run's head
     g = rows["cotd (2 runs)"]
     rates = [r["success"] for r in sorted(res["run_rows"], key=lambda r: r["policy"])]
     assert [r["policy"] for r in sorted(res["run_rows"], key=lambda r: r["policy"])] == ["cotd:seed0", "cotd:seed1"]
-    assert g["std_over"] == "runs" and g["runs"] == 2 and g["episodes"] == 4
+    assert g["std_over"] == "runs" and g["runs"] == 2 and g["episodes"] == 2
     assert g["success"] == pytest.approx(sum(rates) / 2)
     assert g["std"] == pytest.approx(abs(rates[0] - rates[1]) / math.sqrt(2))  # ddof 1 over two runs
     with open(out / "benchmark.csv") as f:

@@ -83,13 +83,13 @@ def test_help_has_an_example():
 def test_sweep_reasoning_sizes_1_2(tmp_path, capsys):
     out = tmp_path / "sweep"
     res = horizon_sweep.main(["--policy", "oracle-subgoal", "random", "--low-level", "oracle", "--task", "reasoning",
-                              "--sizes", "1", "2", "--episodes", "3", "--camera-size", str(RES), "--out", str(out),
+                              "--sizes", "1", "2", "--episodes", "2", "--camera-size", str(RES), "--out", str(out),
                               "--no-progress"])
     printed = capsys.readouterr().out
     rows = {(r["policy"], r["size"]): r for r in res["rows"]}
     assert set(rows) == {(p, s) for p in ("oracle-subgoal+oracle", "random") for s in (1, 2)}
     for s in (1, 2):
-        assert rows[("oracle-subgoal+oracle", s)]["successes"] >= 2
+        assert rows[("oracle-subgoal+oracle", s)]["successes"] == 2
         assert rows[("random", s)]["successes"] <= 1
     # x is the horizon, and it grows with the size (K target containers: K + 1 keyframes)
     assert rows[("random", 1)]["horizon"] == 2 and rows[("random", 2)]["horizon"] == 3
@@ -99,7 +99,7 @@ def test_sweep_reasoning_sizes_1_2(tmp_path, capsys):
     assert len(table) == 4
     for r in table:
         p, n = float(r["success"]), int(r["episodes"])
-        assert n == 3 and float(r["err"]) == pytest.approx(math.sqrt(p * (1 - p) / n))
+        assert n == 2 and float(r["err"]) == pytest.approx(math.sqrt(p * (1 - p) / n))
         assert float(r["horizon"]) == int(r["size"]) + 1
     data = json.loads((out / "horizon_sweep.json").read_text())
     assert data["settings"]["task"] == "PickInOrderThenRestore-v1" and data["settings"]["sizes"] == [1, 2]

@@ -19,19 +19,12 @@ from cotd_maniskill.assets.partitions import LEVELS
 from tasks import TASK_MODULES, TASKS, check_task_id
 from tasks.oracle import make_task_env, run_oracle
 
+from helpers import first_seed_where
+
 TASK_IDS = sorted(TASKS)
 #: The contract's larger size: min(this, the largest that fits) (the largest sizes take minutes;
 #: `python -m tasks.check_oracles` measures them).
 LARGER_SIZE_CAP = 4
-
-
-def seed_where(env, pred, start: int = 0, tries: int = 60) -> int:
-    """The first seed from `start` whose episode satisfies pred(base env); the env is left reset to it."""
-    for seed in range(start, start + tries):
-        env.reset(seed=seed)
-        if pred(env.unwrapped):
-            return seed
-    raise AssertionError("no such episode in the seeds tried")
 
 
 def solved(rollout) -> bool:
@@ -120,7 +113,7 @@ def test_same_seed_same_episode(task_env):
 
 def test_oracle_solves_and_is_deterministic(task_env):
     task_id, env = task_env
-    seed = seed_where(env, lambda b: b.horizon >= 2, start=5)
+    seed = first_seed_where(env, lambda b: b.horizon >= 2, start=5)
     rollout = run_oracle(env, seed)
     assert solved(rollout), f"{task_id} seed {seed}: {rollout.failure}"
     env.reset(seed=seed + 1)  # another episode in between
@@ -137,7 +130,7 @@ def test_oracle_solves_and_is_deterministic(task_env):
 def test_state_round_trip_after_one_primitive(task_env):
     task_id, env = task_env
     base = env.unwrapped
-    seed = seed_where(env, lambda b: b.horizon >= 2, start=7)
+    seed = first_seed_where(env, lambda b: b.horizon >= 2, start=7)
     env.step(base.oracle_action())
     saved = base.get_state_dict()
     snapshot = base.get_state()

@@ -20,6 +20,8 @@ from tasks.oracle import make_task_env, run_oracle
 from tasks.rearrange_then_restore import env as R
 from tasks.rearrange_then_restore.oracle import stable_grasps, world_grasps
 
+from helpers import first_seed_where
+
 TASK = "RearrangeThenRestore-v1"
 
 
@@ -34,15 +36,6 @@ def env(make_task):
 @pytest.fixture(scope="module")
 def env_l3(make_task):
     return make_task(TASK, level="L3", camera_size=32)
-
-
-def find_seed(env, pred, start=0, limit=80):
-    """The first seed from `start` whose episode satisfies pred(base); the env is left reset to it."""
-    for seed in range(start, start + limit):
-        env.reset(seed=seed)
-        if pred(env.unwrapped):
-            return seed
-    raise AssertionError("no seed found")
 
 
 def place(base, name, xy, yaw=None, z=None):
@@ -178,7 +171,7 @@ def test_not_solved_after_reset(env):
 
 
 def test_phases_and_wrong_scenes(env):
-    find_seed(env, lambda b: b.episode.extra["num_targets"] == 2)
+    first_seed_where(env, lambda b: b.episode.extra["num_targets"] == 2)
     base = env.unwrapped
     t0, t1 = base.objects_with_role("target")
     # restored without ever matching the goals: not a success
@@ -211,7 +204,7 @@ def test_phases_and_wrong_scenes(env):
 
 
 def test_distractor_on_goal_blocks_success(env):
-    find_seed(env, lambda b: b.episode.extra["num_targets"] == 1 and b.episode.extra["conflicts"])
+    first_seed_where(env, lambda b: b.episode.extra["num_targets"] == 1 and b.episode.extra["conflicts"])
     base = env.unwrapped
     (t,) = base.objects_with_role("target")
     (d,) = base.objects_with_role("distractor")
@@ -241,7 +234,7 @@ def test_lost_target_fails(env):
 
 
 def test_l3_rotate_check(env_l3):
-    find_seed(env_l3, demand_is("rotate"))
+    first_seed_where(env_l3, demand_is("rotate"))
     base = env_l3.unwrapped
     d = base.episode.extra["demand"]
     a, angle = d["object"], np.deg2rad(d["angle_deg"])
@@ -269,7 +262,7 @@ def test_l3_rotate_check(env_l3):
 
 @pytest.mark.parametrize("n", [1, 2])
 def test_l3_stack_check(env_l3, n):
-    find_seed(env_l3, demand_is("stack", n=n))
+    first_seed_where(env_l3, demand_is("stack", n=n))
     base = env_l3.unwrapped
     d = base.episode.extra["demand"]
     a, b = d["object"], d["base"]
@@ -308,7 +301,7 @@ def _check_rollout(rollout):
 
 
 def test_oracle_moves_a_distractor_off_a_goal_first(env):
-    seed = find_seed(env, lambda b: b.episode.extra["conflicts"])
+    seed = first_seed_where(env, lambda b: b.episode.extra["conflicts"])
     base = env.unwrapped
     conflicts = base.episode.extra["conflicts"]
     assert all(key[0] == "spot" and name in conflicts for key, name, *_ in base.pending_moves())
@@ -335,7 +328,7 @@ def test_oracle_plans_ahead(env):
 
 def test_oracle_solves_l3(env_l3):
     for kind in ("rotate", "stack"):
-        seed = find_seed(env_l3, demand_is(kind))
+        seed = first_seed_where(env_l3, demand_is(kind))
         rollout = run_oracle(env_l3, seed)
         _check_rollout(rollout)
         assert env_l3.unwrapped.horizon == 2 * env_l3.unwrapped.episode.extra["num_targets"] + \
@@ -361,7 +354,7 @@ def _check_assets(base):
 
 
 def test_prompt_train(env):
-    find_seed(env, lambda b: b.episode.extra["num_targets"] >= 2)
+    first_seed_where(env, lambda b: b.episode.extra["num_targets"] >= 2)
     base = env.unwrapped
     prompt = _check_assets(base)
     assert prompt.template == R.PROMPT_TEMPLATE and prompt.placeholders == ["scene"]
@@ -390,10 +383,10 @@ def test_prompt_l3_demands(env_l3):
             assert list(base.episode.assets["object"].placements) == [d["object"]]
             assert list(base.episode.assets["base_object"].placements) == [d["base"]]
     assert seen == {"rotate", "stack"}
-    find_seed(env_l3, demand_is("stack"))
+    first_seed_where(env_l3, demand_is("stack"))
     prompt = _check_assets(env_l3.unwrapped)
     assert prompt.text.endswith("Finally stack {object} on {base_object}.")
-    find_seed(env_l3, demand_is("rotate"))
+    first_seed_where(env_l3, demand_is("rotate"))
     prompt = _check_assets(env_l3.unwrapped)
     assert prompt.text.endswith(f"Finally rotate {{object}} {prompt.words['angle']} degrees.")
 

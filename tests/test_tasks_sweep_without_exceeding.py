@@ -38,6 +38,8 @@ from tasks.sweep_without_exceeding.oracle import (
 )
 from tasks.sweep_without_exceeding.scene import BLOCK_HALF, X_OPEN, Y_INNER, Layout, block_extent
 
+from helpers import first_seed_where
+
 TASK = SweepWithoutExceeding.TASK_ID
 
 
@@ -54,13 +56,9 @@ def env_l3(make_task):
     return make_task(TASK, level="L3", camera_size=128)
 
 
-def find_seed(env, cond, start=0, tries=60):
-    """The first seed whose episode satisfies cond(extra) (resets the env to it)."""
-    for seed in range(start, start + tries):
-        env.reset(seed=seed)
-        if cond(env.unwrapped.episode.extra):
-            return seed
-    raise AssertionError("no such episode in the seeds tried")
+def find_seed(env, cond, start=0):
+    """The first seed whose episode satisfies cond(episode.extra) (the env is reset to it)."""
+    return first_seed_where(env, lambda base: cond(base.episode.extra), start)
 
 
 def zone_xy(base, lane: float, gap: float) -> np.ndarray:
