@@ -137,4 +137,3 @@ def make_task():
     yield make
     for env in envs:
         env.close()
-
