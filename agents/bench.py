@@ -110,8 +110,14 @@ def print_train_table(rows: list[dict[str, Any]], preset: str, workers: int, thr
 
 # ---------------------------------------------------------------------------------- low level
 def trained_policy_dir(run: Path) -> Path:
-    """RUN/policy, or RUN when it is a policy directory itself."""
-    return run / "policy" if (run / "policy" / "config.json").is_file() else run
+    """RUN/policy, or RUN when it is a policy directory itself. A run still training (a
+    checkpoint, no policy yet: `agents.train` writes policy/ at its end) is refused by name."""
+    if (run / "policy" / "config.json").is_file():
+        return run / "policy"
+    if (run / "checkpoint").is_dir() and not (run / "model.safetensors").is_file():
+        raise FileNotFoundError(f"{run}: no policy/ yet (agents.train writes it when its stages end; "
+                                f"the training so far is in {run / 'checkpoint'}, and --resume continues it)")
+    return run
 
 
 def bench_low_level(run: Path, data: list[str], samples: int | None, threads: int) -> dict[str, dict[str, float]]:
@@ -232,6 +238,11 @@ def main(argv=None) -> dict[str, Any]:
     gr.add_argument("--samples", type=int, default=None, help="at most this many samples per task (default: all)")
     gr.add_argument("--threads", type=int, default=1, help="torch threads")
     args = parser.parse_args(argv)
+    if args.what in ("grounding", "low-level"):
+        try:
+            trained_policy_dir(args.run)
+        except FileNotFoundError as err:
+            parser.error(str(err))
     if args.what == "grounding":
         results = bench_grounding(args.run, args.data, args.samples, args.threads)
         print_grounding_table(args.run, results)

@@ -46,6 +46,16 @@ def test_train_rejects_nonpositive_steps(demos, capsys):
     assert err.value.code == 2 and "--steps must be > 0" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("what", ["grounding", "low-level"])
+def test_a_run_still_training_is_refused_by_name(what, demos, tmp_path, capsys):
+    run = tmp_path / "run"
+    (run / "checkpoint").mkdir(parents=True)
+    (run / "config.json").write_text("{}")
+    with pytest.raises(SystemExit) as err:
+        bench.main([what, "--run", str(run), "--data", str(demos)])
+    assert err.value.code == 2 and f"{run}: no policy/ yet" in capsys.readouterr().err
+
+
 def test_no_samplers_subcommand(capsys):
     with pytest.raises(SystemExit):
         bench.main(["samplers", "--policy", "p", "--data", "d"])
