@@ -114,9 +114,10 @@ def trained_policy_dir(run: Path) -> Path:
     checkpoint, no policy yet: `agents.train` writes policy/ at its end) is refused by name."""
     if (run / "policy" / "config.json").is_file():
         return run / "policy"
-    if (run / "checkpoint").is_dir() and not (run / "model.safetensors").is_file():
+    started = (run / "data.json").is_file() or (run / "checkpoint").is_dir()  # what agents.train writes first
+    if started and not (run / "model.safetensors").is_file():
         raise FileNotFoundError(f"{run}: no policy/ yet (agents.train writes it when its stages end; "
-                                f"the training so far is in {run / 'checkpoint'}, and --resume continues it)")
+                                f"its checkpoints are in {run / 'checkpoint'}, and --resume continues it)")
     return run
 
 

@@ -46,11 +46,15 @@ def test_train_rejects_nonpositive_steps(demos, capsys):
     assert err.value.code == 2 and "--steps must be > 0" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("what", ["grounding", "low-level"])
-def test_a_run_still_training_is_refused_by_name(what, demos, tmp_path, capsys):
+@pytest.mark.parametrize("what, written", [("grounding", "checkpoint"), ("low-level", "data.json")])
+def test_a_run_still_training_is_refused_by_name(what, written, demos, tmp_path, capsys):
     run = tmp_path / "run"
-    (run / "checkpoint").mkdir(parents=True)
+    run.mkdir()
     (run / "config.json").write_text("{}")
+    if written == "checkpoint":
+        (run / "checkpoint").mkdir()
+    else:
+        (run / "data.json").write_text("{}")
     with pytest.raises(SystemExit) as err:
         bench.main([what, "--run", str(run), "--data", str(demos)])
     assert err.value.code == 2 and f"{run}: no policy/ yet" in capsys.readouterr().err
