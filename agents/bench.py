@@ -110,8 +110,9 @@ def print_train_table(rows: list[dict[str, Any]], preset: str, workers: int, thr
 
 # ---------------------------------------------------------------------------------- low level
 def trained_policy_dir(run: Path) -> Path:
-    """RUN/policy, or RUN when it is a policy directory itself. A run still training (a
-    checkpoint, no policy yet: `agents.train` writes policy/ at its end) is refused by name."""
+    """RUN/policy, or RUN when it is a policy directory itself. A run still training (its
+    data.json or checkpoint/ written, no policy/ yet: `agents.train` writes that at its end) is
+    refused by name."""
     if (run / "policy" / "config.json").is_file():
         return run / "policy"
     started = (run / "data.json").is_file() or (run / "checkpoint").is_dir()  # what agents.train writes first
