@@ -44,6 +44,7 @@ from typing import Any
 
 from agents.config import head_names
 from agents.policy import STAGE_PART, STAGES
+from agents.runs import trained_policy_dir
 
 DATA_WAIT_TARGET = 0.05
 
@@ -109,19 +110,6 @@ def print_train_table(rows: list[dict[str, Any]], preset: str, workers: int, thr
 
 
 # ---------------------------------------------------------------------------------- low level
-def trained_policy_dir(run: Path) -> Path:
-    """RUN/policy, or RUN when it is a policy directory itself. A run still training (its
-    data.json or checkpoint/ written, no policy/ yet: `agents.train` writes that at its end) is
-    refused by name."""
-    if (run / "policy" / "config.json").is_file():
-        return run / "policy"
-    started = (run / "data.json").is_file() or (run / "checkpoint").is_dir()  # what agents.train writes first
-    if started and not (run / "model.safetensors").is_file():
-        raise FileNotFoundError(f"{run}: no policy/ yet (agents.train writes it when its stages end; "
-                                f"its checkpoints are in {run / 'checkpoint'}, and --resume continues it)")
-    return run
-
-
 def bench_low_level(run: Path, data: list[str], samples: int | None, threads: int) -> dict[str, dict[str, float]]:
     """{"task level": summary} of the run's low-level head on each held-out demonstration set of `data`."""
     import torch

@@ -64,6 +64,24 @@ def run_manifest(run: str | Path) -> dict[str, Any] | None:
     return None
 
 
+def trained_policy_dir(run: str | Path) -> Path:
+    """RUN/policy (or RUN itself when it is a policy directory): the directory holding config.json
+    and model.safetensors. FileNotFoundError naming the run otherwise: no such directory, a run
+    still training (its data.json or checkpoint/ written, no policy/ yet: `agents.train` writes
+    that when its stages end), or nothing trained here."""
+    run = Path(run)
+    for candidate in (run / POLICY_DIR, run):
+        if (candidate / "config.json").is_file() and (candidate / "model.safetensors").is_file():
+            return candidate
+    if not run.exists():
+        raise FileNotFoundError(f"{run}: no such run directory")
+    if (run / DATA_MANIFEST).is_file() or (run / "checkpoint").is_dir():  # what agents.train writes first
+        raise FileNotFoundError(f"{run}: no policy/ yet (agents.train writes it when its stages end; "
+                                f"its checkpoints are in {run / 'checkpoint'}, and --resume continues it)")
+    raise FileNotFoundError(f"{run}: no trained policy here (expected {run}/{POLICY_DIR}/ with config.json and "
+                            f"model.safetensors, as agents.train writes at the end of a run)")
+
+
 def trained_steps(policy_dir: str | Path) -> dict[str, int] | None:
     """{stage: steps} a policy directory's stages were trained for; None if unrecorded."""
     path = Path(policy_dir) / TRAINED_STEPS
@@ -77,4 +95,4 @@ def run_method(run: str | Path) -> str:
 
 
 __all__ = ["RUNS_DIR", "POLICY_DIR", "DATA_MANIFEST", "DEFAULT_METHOD", "new_run_dir", "trained_runs", "latest_run",
-           "run_manifest", "run_method", "TRAINED_STEPS", "trained_steps"]
+           "run_manifest", "run_method", "TRAINED_STEPS", "trained_steps", "trained_policy_dir"]

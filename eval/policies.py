@@ -42,7 +42,7 @@ import torch
 from safetensors import safe_open
 
 from agents.registry import Registry
-from agents.runs import POLICY_DIR, run_manifest, run_method
+from agents.runs import run_manifest, run_method, trained_policy_dir
 from cotd_maniskill.asset_styles import DEFAULT_PROMPT_ASSETS, LEGACY_PROMPT_ASSETS
 from eval.interface import observe, prompt_sample, to_primitive
 
@@ -130,14 +130,10 @@ def check_checkpoint(path: Path, config_class=None) -> Path:
 
 def policy_dir(run: str | Path) -> Path:
     """RUN/policy (or RUN itself when it is a policy directory); a clear error otherwise."""
-    run = Path(run)
-    for candidate in (run / POLICY_DIR, run):
-        if (candidate / "config.json").is_file() and (candidate / "model.safetensors").is_file():
-            return candidate
-    if not run.exists():
-        raise PolicyError(f"{run}: no such run directory")
-    raise PolicyError(f"{run}: no trained policy here (expected {run}/policy/ with config.json and "
-                      f"model.safetensors, as agents.train writes at the end of a run)")
+    try:
+        return trained_policy_dir(run)
+    except FileNotFoundError as err:
+        raise PolicyError(str(err)) from None
 
 
 def training_seeds(run: str | Path) -> dict[str, dict[str, list[int]]] | None:
