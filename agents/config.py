@@ -845,7 +845,8 @@ class DataConfig(ConfigBase):
             self._fail("residual_threshold", f"must be >= 0, got {self.residual_threshold!r}")
 
 
-DONE_SOURCES = ("progress_head", "grounding")
+#: Which head ends the closed loop (`InferenceConfig.done_from`); "never": none does.
+DONE_SOURCES = ("progress_head", "grounding", "never")
 #: What the closed loop gives the low-level head as its goal (`InferenceConfig.subgoal_from`).
 SUBGOAL_SOURCES = ("planner", "draft")
 
@@ -860,7 +861,10 @@ class InferenceConfig(ConfigBase):
     first scene equals the last, x_0 = x_K, so done is ambiguous there), or after `max_subgoals`
     subgoals (None: no limit). `done_from` says which head gives the done probability: the
     progress head on z_align (the paper) or the grounding module, which also knows how many
-    subgoals were drawn (`agents.grounding`; needs `grounding.enabled`). `count_reached_only`: the
+    subgoals were drawn (`agents.grounding`; needs `grounding.enabled`), or "never": the loop
+    does not stop itself, and the episode ends at the task's own success or failure or at its
+    primitive budget, as VIMA-Bench ends the episodes of a policy with no done signal (and as
+    SuSIE's loop runs here); a done said too early is then not the end. `count_reached_only`: the
     count the grounding module sees leaves out the subgoals after which the top view did not
     change (a primitive that was not executed), so that the step is drawn again rather than
     skipped. `subgoal_from` says what the low-level head is given: the planner's subgoal, or

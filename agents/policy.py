@@ -358,9 +358,10 @@ class CoTDiffusionPolicy(nn.Module):
 
     @torch.no_grad()
     def act(self, obs: Mapping[str, Any]) -> np.ndarray | None:
-        """One step of the closed loop: z_align of (x_0, obs, prompt); None if the progress head
-        says the chain is done (or `inference.max_subgoals` subgoals were drawn); else the next
-        subgoal image from the current one (planner sampler, EMA weights, CFG), kept as
+        """One step of the closed loop: z_align of (x_0, obs, prompt); None if the head
+        `inference.done_from` names says the chain is done (or `inference.max_subgoals` subgoals
+        were drawn); else the next subgoal image from the current one (planner sampler, EMA
+        weights, CFG), kept as
         `last_subgoal` (uint8 (V, 3, H, W)), and the low-level head's primitive action towards it:
         float32 (6,) = pose0 x, y, yaw, pose1 x, y, yaw (as the dataset's `action`).
 
@@ -401,7 +402,8 @@ class CoTDiffusionPolicy(nn.Module):
         self.last_info = {"done_prob": done_prob, "progress": progress.item(), "subgoals": loop["subgoals"],
                           "reached": loop["reached"], "phase": loop["phase"]}
         limit = cfg.inference.max_subgoals
-        says_done = done_prob >= cfg.inference.done_threshold and loop["subgoals"] >= cfg.inference.min_subgoals
+        says_done = (cfg.inference.done_from != "never" and done_prob >= cfg.inference.done_threshold
+                     and loop["subgoals"] >= cfg.inference.min_subgoals)
         if says_done or (limit is not None and loop["subgoals"] >= limit):
             self.last_info["done"] = True
             return None

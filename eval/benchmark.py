@@ -9,6 +9,9 @@ Runs every (policy, task, level) on the evaluation seeds FIRST .. FIRST+N-1 (`--
 `eval.runner.DEFAULT_EVAL_SEED`; refused if they overlap a run's training seeds) at task size
 `--size` (default: the task's own, possibly sampled per episode). Episode records go to
 DIR/episodes.jsonl as they arrive, so a rerun with the same DIR runs only what is missing.
+Records are keyed by policy label, task, level, size and seed: runs evaluated into separate DIRs
+pool without a new episode when their episodes.jsonl files are concatenated into one DIR and
+the command is given all the runs.
 
 Policies: each `--run` is a `cotd` policy; `--policy oracle-subgoal` adds the upper bound (oracle
 keyframes as subgoals, the FIRST run's learned low-level head acting; `--low-level oracle`: the
@@ -147,7 +150,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if args.episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {args.episodes}")
     policies = cc.policy_specs(args.run, args.policy, args.low_level, args.sampler, args.sampling_steps,
-                               args.subgoal_from)
+                               args.subgoal_from, args.done_from)
     seeds = list(range(args.seed, args.seed + args.episodes))
     settings = cc.check_all(policies, [(t, lv, args.size) for t in dict.fromkeys(args.tasks) for lv in
                                        dict.fromkeys(args.levels)], seeds)

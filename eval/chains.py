@@ -234,7 +234,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         args.length = len(args.chain)
         cls.check_size(args.length)
     policies = policy_specs(args.run, args.policy, args.low_level, args.sampler, args.sampling_steps,
-                            args.subgoal_from)
+                            args.subgoal_from, args.done_from)
     seeds = list(range(args.seed, args.seed + args.chains))
     for pol in policies:
         check_seeds(pol.spec, TASK, seeds)

@@ -37,10 +37,10 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from agents.runs import TRAINED_STEPS, run_method, trained_steps
-from agents.config import SUBGOAL_SOURCES
+from agents.config import DONE_SOURCES, SUBGOAL_SOURCES
 from agents.samplers import SAMPLERS
 from eval.policies import (LOW_LEVELS, POLICY_KINDS, PolicyError, PolicySpec, image_spec, policy_dir,
-                           subgoal_mark)
+                           acting_mark)
 from eval.runner import DEFAULT_EVAL_SEED, LEVELS, SeedOverlapError, check_seeds, check_setting
 
 #: z of a two-sided 95% interval.
@@ -57,8 +57,8 @@ def parser(prog: str, doc: str | None) -> argparse.ArgumentParser:
 
 
 def add_policy_args(p: argparse.ArgumentParser, default_kinds: Sequence[str], run_default: str | None = None) -> None:
-    """--run, --policy, --low-level, --sampler, --sampling-steps, --camera-size. `run_default`:
-    what the command takes without --run, for its help."""
+    """--run, --policy, --low-level, --sampler, --sampling-steps, --subgoal-from, --done-from,
+    --camera-size. `run_default`: what the command takes without --run, for its help."""
     g = p.add_argument_group("policies")
     g.add_argument("--run", action="extend", nargs="+", default=[], metavar="RUN",
                    help="training run directories (RUN/policy holds the checkpoint); each is a cotd policy, "
@@ -75,6 +75,9 @@ def add_policy_args(p: argparse.ArgumentParser, default_kinds: Sequence[str], ru
     g.add_argument("--subgoal-from", default=None, choices=SUBGOAL_SOURCES,
                    help="override what the runs' low-level head is given: the planner's subgoal, or draft, the "
                         "subgoal drafted from the grounding maps with no planner (agents.drafts; the ablation)")
+    g.add_argument("--done-from", default=None, choices=DONE_SOURCES,
+                   help="override which head ends the runs' closed loop: progress_head, grounding, or never (the "
+                        "loop never stops itself; an episode ends at the task's success or failure or its budget)")
     g.add_argument("--camera-size", type=int, default=None,
                    help="render size of policies without a checkpoint (default: the first run's image size, "
                         "else 64); checkpointed policies render at their training size")
@@ -167,7 +170,7 @@ def recipe_key(run: str, method: str) -> str:
 
 def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence[str] = ("learned",),
                  sampler: str | None = None, sampling_steps: int | None = None,
-                 subgoal_from: str | None = None) -> list[Policy]:
+                 subgoal_from: str | None = None, done_from: str | None = None) -> list[Policy]:
     """The policies named on a command line (see the module docstring). A run without a
     checkpoint raises `PolicyError` (from `policy_dir`), before anything runs."""
     runs = [str(r) for r in runs]
@@ -195,10 +198,10 @@ def policy_specs(runs: Sequence[str], kinds: Sequence[str], low_levels: Sequence
             recipes_of = Counter(method for method, _ in by_recipe)
             for (method, _), recipe_runs in by_recipe.items():
                 trained = [make_spec(kind=name, run=r, sampler=sampler, sampling_steps=sampling_steps,
-                                     subgoal_from=subgoal_from)
+                                     subgoal_from=subgoal_from, done_from=done_from)
                            for r in recipe_runs]
                 named = method if recipes_of[method] == 1 else f"{method}:{Path(recipe_runs[0]).name}"
-                group = f"{named}{subgoal_mark(subgoal_from)} ({len(trained)} runs)" if len(trained) > 1 else None
+                group = f"{named}{acting_mark(subgoal_from, done_from)} ({len(trained)} runs)" if len(trained) > 1 else None
                 out += [Policy(s, group or s.label) for s in trained]
         elif name in kinds:
             for low in dict.fromkeys(low_levels if kind.takes_low_level else ("learned",)):

@@ -186,7 +186,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     # the settings first: an unknown task / level or a size out of range says so before a run is read
     settings = {t: [check_setting(t, args.level, size) for size in task_sizes] for t, task_sizes in sizes.items()}
     policies = cc.policy_specs(args.run, args.policy, args.low_level, args.sampler, args.sampling_steps,
-                               args.subgoal_from)
+                               args.subgoal_from, args.done_from)
     settings = {t: cc.check_all(policies, s, seeds) for t, s in settings.items()}
     result: dict[str, Any] = {"rows": [], "records": [], "paths": {}}
     for task, task_settings in settings.items():

@@ -59,8 +59,10 @@ class PolicySpec:
     """A picklable description of a policy; each worker builds its own (`make_agent`).
 
     run: a training run directory (RUN, with RUN/policy) or a policy directory itself.
-    sampler / sampling_steps / guidance_scale / subgoal_from: override the checkpoint's inference
-    settings (`subgoal_from="draft"`: the subgoal drafted from the grounding maps, no planner).
+    sampler / sampling_steps / guidance_scale / subgoal_from / done_from: override the checkpoint's
+    inference settings (`subgoal_from="draft"`: the subgoal drafted from the grounding maps, no
+    planner; `done_from="never"`: the loop never stops itself, the episode ends at the task's
+    success or failure or its budget).
     name: the label in tables and plots (default: derived from kind and run)."""
 
     kind: str
@@ -70,6 +72,7 @@ class PolicySpec:
     sampling_steps: int | None = None
     guidance_scale: float | None = None
     subgoal_from: str | None = None
+    done_from: str | None = None
     device: str = "cpu"
     name: str | None = None
 
@@ -98,9 +101,12 @@ class PolicySpec:
         return {**asdict(self), "label": self.label}
 
 
-def subgoal_mark(subgoal_from: str | None) -> str:
-    """What a label adds for a run acting on other subgoals than its planner's: "[draft]"."""
-    return "" if subgoal_from in (None, "planner") else f"[{subgoal_from}]"
+def acting_mark(subgoal_from: str | None, done_from: str | None = None) -> str:
+    """What a label adds for a run acting otherwise than its checkpoint says: "[draft]" (other
+    subgoals than its planner's), "[done:never]" (another done source), "[draft,done:never]"."""
+    marks = ([] if subgoal_from in (None, "planner") else [subgoal_from]) + \
+        ([] if done_from is None else [f"done:{done_from}"])
+    return f"[{','.join(marks)}]" if marks else ""
 
 
 def check_checkpoint(path: Path, config_class=None) -> Path:
@@ -157,6 +163,8 @@ def load_run_policy(spec: PolicySpec):
         overrides["planner.guidance_scale"] = spec.guidance_scale
     if spec.subgoal_from is not None:
         overrides["inference.subgoal_from"] = spec.subgoal_from
+    if spec.done_from is not None:
+        overrides["inference.done_from"] = spec.done_from
     if overrides:
         policy.cfg = policy.cfg.with_overrides(**overrides)
     policy.eval()
@@ -337,7 +345,7 @@ class TrainedRunKind(PolicyKind):
     @classmethod
     def label(cls, spec: PolicySpec) -> str:
         # the method it was trained with, the run, and what it acts on when not its planner
-        return f"{run_method(spec.run)}:{Path(spec.run).name}{subgoal_mark(spec.subgoal_from)}"
+        return f"{run_method(spec.run)}:{Path(spec.run).name}{acting_mark(spec.subgoal_from, spec.done_from)}"
 
     @classmethod
     def make_agent(cls, spec: PolicySpec, make_env) -> Agent:

@@ -73,6 +73,20 @@ def sweep_demos(made_once):
 
 
 @pytest.fixture(scope="session")
+def tiny_sweep_run(made_once, sweep_demos):
+    """A cpu-tiny run (every stage, 2 steps of batch 2, training seed 0) on `sweep_demos`, made
+    once per test run (RUN/seed0: its label is "seed0"). Tests read it; one that changes a run
+    changes a copy."""
+    from agents import train
+
+    def make(out):
+        train.main(["--data", str(sweep_demos), "--out", str(out / "seed0"), "--preset", "cpu-tiny", "--stage", "all",
+                    "--steps", "2", "--batch-size", "2", "--seed", "0", "--threads", "1", "--no-progress"])
+
+    return made_once("tiny-sweep-run", make) / "seed0"
+
+
+@pytest.fixture(scope="session")
 def reasoning_demos(made_once):
     """Four PickInOrderThenRestore train-level demonstrations at 32 px, made once per test run
     (the grounding, draft and evaluation-runner tests)."""

@@ -225,6 +225,21 @@ def test_reset_and_act_give_an_action_then_stop_when_done(dataset, done_from):
         policy.act({**obs_of(sample), "rgb": sample["x_cur"][:1]})
 
 
+def test_a_loop_told_never_to_stop_acts_whatever_its_done_heads_say(dataset):
+    policy = make_policy(dataset, **{"inference.done_from": "never"})
+    sample = dataset[0]
+    with torch.no_grad():  # both heads certain the chain is done
+        policy.alignment.progress_head.net[-1].bias[0] = 50.0
+        policy.alignment.grounding.done_out[-1].bias[0] = 50.0
+    policy.reset(sample["prompt"], obs_of(sample, "0"))
+    for frame in ("prev", "cur", "cur"):
+        assert policy.act(obs_of(sample, frame)) is not None and not policy.last_info["done"]
+    assert policy.last_info["done_prob"] > 0.5 and policy.last_info["subgoals"] == 3
+    capped = make_policy(dataset, **{"inference.done_from": "never", "inference.max_subgoals": 1})
+    capped.reset(sample["prompt"], obs_of(sample, "0"))
+    assert capped.act(obs_of(sample, "prev")) is not None and capped.act(obs_of(sample, "cur")) is None
+
+
 def test_act_does_not_repeat_a_pick_that_moved_nothing(dataset):
     """The scene unchanged after an action (the primitive failed): the next pick is elsewhere;
     a changed scene forgets the failed picks."""

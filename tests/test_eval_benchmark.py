@@ -163,16 +163,13 @@ def test_benchmark_loop_check_policies(tmp_path, capsys):
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory, sweep_demos):
+def runs(tmp_path_factory, sweep_demos, tiny_sweep_run):
     """Two tiny runs (training seeds 0 and 1) on the session's 3 SweepWithoutExceeding
-    demonstrations (seeds 0-2, 32 px; see conftest)."""
-    root = tmp_path_factory.mktemp("bench-runs")
-    out = []
-    for seed in (0, 1):
-        train.main(["--data", str(sweep_demos), "--out", str(root / f"seed{seed}"), "--preset", "cpu-tiny",
-                    "--stage", "all", "--steps", "2", "--batch-size", "2", "--seed", str(seed), "--no-progress"])
-        out.append(root / f"seed{seed}")
-    return out
+    demonstrations (seeds 0-2, 32 px; see conftest): the session's run and one more."""
+    seed1 = tmp_path_factory.mktemp("bench-runs") / "seed1"
+    train.main(["--data", str(sweep_demos), "--out", str(seed1), "--preset", "cpu-tiny", "--stage", "all",
+                "--steps", "2", "--batch-size", "2", "--seed", "1", "--no-progress"])
+    return [tiny_sweep_run, seed1]
 
 
 def test_benchmark_several_runs(runs, tmp_path):

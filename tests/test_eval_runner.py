@@ -189,6 +189,19 @@ def test_a_run_acts_on_its_drafted_subgoals_when_told(tiny_run):
     assert r["primitives"] >= 1 or r["failure"] == "policy said done before success"
 
 
+def test_a_run_told_never_to_stop_is_labelled_and_loaded_so(tiny_run):
+    """`--done-from never`: the override reaches the loaded policy and the label says it."""
+    from eval.cli_common import policy_specs
+    from eval.policies import load_run_policy
+
+    spec = PolicySpec("cotd", run=str(tiny_run), done_from="never")
+    assert spec.label == PolicySpec("cotd", run=str(tiny_run)).label + "[done:never]"
+    assert PolicySpec("cotd", run=str(tiny_run), subgoal_from="draft", done_from="never").label.endswith(
+        "[draft,done:never]")
+    assert load_run_policy(spec).cfg.inference.done_from == "never"
+    assert [p.label for p in policy_specs([str(tiny_run)], ["cotd"], done_from="never")] == [spec.label]
+
+
 def test_training_seeds_are_refused(tiny_run, demos):
     trained = KeyframeDataset(demos).seeds()[TASK]["train"]
     assert json.loads((tiny_run / "data.json").read_text())["seeds"][TASK]["train"] == trained

@@ -16,7 +16,6 @@ import pytest
 import torch
 from PIL import Image
 
-from agents import train
 from agents.planner import planner_condition
 from agents.policy import CoTDiffusionPolicy
 from cotd_maniskill import gen_demos
@@ -33,12 +32,8 @@ def _one_thread(one_torch_thread):
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory, sweep_demos):
-    root = tmp_path_factory.mktemp("subgoal_quality")
-    data = sweep_demos
-    train.main(["--data", str(data), "--out", str(root / "run"), "--preset", "cpu-tiny", "--stage", "all",
-                "--steps", "2", "--batch-size", "2", "--no-progress"])
-    return data, root / "run" / "policy"
+def trained(sweep_demos, tiny_sweep_run):
+    return sweep_demos, tiny_sweep_run / "policy"
 
 
 def tiny_clip(path):
