@@ -359,11 +359,11 @@ class CoTDiffusionPolicy(nn.Module):
     @torch.no_grad()
     def act(self, obs: Mapping[str, Any]) -> np.ndarray | None:
         """One step of the closed loop: z_align of (x_0, obs, prompt); None if the head
-        `inference.done_from` names says the chain is done (or `inference.max_subgoals` subgoals
-        were drawn); else the next subgoal image from the current one (planner sampler, EMA
-        weights, CFG), kept as
-        `last_subgoal` (uint8 (V, 3, H, W)), and the low-level head's primitive action towards it:
-        float32 (6,) = pose0 x, y, yaw, pose1 x, y, yaw (as the dataset's `action`).
+        `inference.done_from` names says the chain is done (none does with "never") or
+        `inference.max_subgoals` subgoals were drawn; else the next subgoal image from the current one
+        (planner sampler, EMA weights, CFG), kept as `last_subgoal` (uint8 (V, 3, H, W)), and the
+        low-level head's primitive action towards it: float32 (6,) = pose0 x, y, yaw, pose1 x, y,
+        yaw (as the dataset's `action`).
 
         `obs`: rgb (V, 3, H, W) uint8, segmentation (V, H, W), end_effector int, objects
         {segmentation id: info} (the ids that are objects; other ids are ignored)."""

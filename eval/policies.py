@@ -344,7 +344,7 @@ class TrainedRunKind(PolicyKind):
 
     @classmethod
     def label(cls, spec: PolicySpec) -> str:
-        # the method it was trained with, the run, and what it acts on when not its planner
+        # the method it was trained with, the run, and how it acts where not as its checkpoint says
         return f"{run_method(spec.run)}:{Path(spec.run).name}{acting_mark(spec.subgoal_from, spec.done_from)}"
 
     @classmethod
