@@ -4,9 +4,11 @@
     python -m cotd_maniskill.gen_demos --task rearrange --level L1 --num-episodes 200 \\
         --out data/demos/rearrange --workers 2
     python -m cotd_maniskill.gen_demos --task all --num-episodes 1000 --shard 3 --num-shards 8
+    python -m cotd_maniskill.gen_demos --task reasoning --size default 1 3 4 --num-episodes 150
 
 Seeds `--seed` .. `--seed + --num-episodes - 1` are attempted (split into disjoint ranges with
-`--shard i --num-shards n`); only successful episodes are written, failed seeds are listed in
+`--shard i --num-shards n`; with several `--size`s, the j-th size on the j-th block of
+`--num-episodes` seeds); only successful episodes are written, failed seeds are listed in
 `summary.json` with their reasons. Work is done in chunks of `--chunk-size` seeds, each written
 to a temporary name and renamed when complete: an interrupted run resumes with the same command
 and skips every seed already attempted. One output directory holds one task (any levels and
@@ -358,6 +360,15 @@ def summarize(out: Path, run: dict | None = None) -> dict:
     return summary
 
 
+def _size(text: str) -> int | None:
+    if text == "default":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a size is an integer or 'default', got {text!r}") from None
+
+
 def plan_seeds(first: int, count: int, shard: int, num_shards: int) -> list[int]:
     """This shard's disjoint, contiguous share of seeds first .. first + count - 1."""
     if not 0 <= shard < num_shards:
@@ -375,7 +386,10 @@ def parse_args(argv=None):
                                                                    f"with no --task, else 100)")
     p.add_argument("--out", type=Path, default=None, help=f"output directory (default {DEFAULT_OUT}[/<task>])")
     p.add_argument("--seed", type=int, default=0, help="first seed; successive seeds follow")
-    p.add_argument("--size", type=int, default=None, help="task size (objects / containers / blocks)")
+    p.add_argument("--size", type=_size, nargs="+", default=[None], metavar="SIZE",
+                   help="task size (objects / containers / blocks), or 'default' (the task's own, maybe "
+                        "sampled per episode); several sizes make a mixed-size set, size j (in the order "
+                        "given) on the j-th block of --num-episodes seeds")
     p.add_argument("--workers", type=int, default=1, help="worker processes on this machine")
     p.add_argument("--shard", type=int, default=0)
     p.add_argument("--num-shards", type=int, default=1)
@@ -414,25 +428,34 @@ def main(argv=None) -> dict:
         bad = [v for v in views if v not in VIEWS]
         if bad or not views:
             raise ValueError(f"unknown views {bad or views}; valid views: {list(VIEWS)}")
+        if len(set(args.size)) < len(args.size):
+            raise ValueError(f"--size lists a size twice: {args.size}")
         for task_id in task_ids:
-            TASKS[task_id].check_size(args.size)
+            for size in args.size:
+                TASKS[task_id].check_size(size)
     except ValueError as err:
         raise SystemExit(f"error: {err}") from None
     root = args.out or DEFAULT_OUT
-    seeds = plan_seeds(args.seed, args.num_episodes, args.shard, args.num_shards)
+    # several sizes: disjoint seed blocks, so no two episodes of the set can be one scene
+    seeds = {size: plan_seeds(args.seed + j * args.num_episodes, args.num_episodes, args.shard, args.num_shards)
+             for j, size in enumerate(args.size)}
 
     chunks, dirs = [], {}
     for task_id in task_ids:
         out = root / task_id if (args.task == "all") else (root if args.out else root / task_id)
         setting = Setting(task_id, views, args.obs_res, not args.no_images, args.prompt_assets)
-        done = scan_directory(out, setting).get((level, args.size), set())
-        todo = [s for s in seeds if s not in done]
+        attempted = scan_directory(out, setting)
         out.mkdir(parents=True, exist_ok=True)
         for tmp in out.glob("*.tmp"):  # left by an interrupted run
             tmp.unlink()
-        dirs[task_id] = (out, len(seeds) - len(todo))
-        for i in range(0, len(todo), args.chunk_size):
-            chunks.append(Chunk(setting, level, args.size, tuple(todo[i:i + args.chunk_size]), str(out)))
+        skipped = 0
+        for size, size_seeds in seeds.items():
+            done = attempted.get((level, size), set())
+            todo = [s for s in size_seeds if s not in done]
+            skipped += len(size_seeds) - len(todo)
+            for i in range(0, len(todo), args.chunk_size):
+                chunks.append(Chunk(setting, level, size, tuple(todo[i:i + args.chunk_size]), str(out)))
+        dirs[task_id] = (out, skipped)
 
     total = sum(len(c.seeds) for c in chunks)
     skipped = sum(n for _, n in dirs.values())

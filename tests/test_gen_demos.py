@@ -139,16 +139,26 @@ def test_resume_after_kill_9_has_no_duplicates(tmp_path):
     assert again["this_run"]["attempted"] == 0
 
 
-def test_no_images(tmp_path):
-    _gen(tmp_path, "--task", SWEEP, "--num-episodes", "1", "--no-images")
-    (path, traj), = _episodes(tmp_path).values()
-    with h5py.File(path) as h5:
-        assert "keyframes" not in h5[traj] and "prompt" not in h5[traj]
-        assert h5[traj]["keyframe_steps"].shape[0] >= 2
-        assert json.loads(h5[traj].attrs["prompt"])["assets"]
+def test_no_images_and_several_sizes_in_one_set(tmp_path):
+    _gen(tmp_path, "--task", SWEEP, "--num-episodes", "1", "--no-images", "--size", "2", "1", "--seed", "5")
+    eps = _episodes(tmp_path)
+    assert sorted(eps) == [5, 6]  # the second size on the next block of seeds
+    sizes = {}
+    for seed, (path, traj) in eps.items():
+        with h5py.File(path) as h5:
+            assert "keyframes" not in h5[traj] and "prompt" not in h5[traj]
+            assert h5[traj]["keyframe_steps"].shape[0] >= 2
+            assert json.loads(h5[traj].attrs["prompt"])["assets"]
+            sizes[seed] = json.loads(h5[traj].attrs["meta"])["size"]
+    assert sizes == {5: 2, 6: 1}
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert set(summary["by_level_and_size"]) == {"train/size-1", "train/size-2"}
+    # the same command again: every seed of both sizes already attempted
+    again = _gen(tmp_path, "--task", SWEEP, "--num-episodes", "1", "--no-images", "--size", "2", "1", "--seed", "5")
+    assert again["this_run"]["attempted"] == 0
 
 
-def test_bad_input(tmp_path, sweep_dir):
+def test_bad_input(tmp_path, sweep_dir, capsys):
     with pytest.raises(SystemExit, match="RearrangeThenRestore-v1"):
         _gen(tmp_path, "--task", "stack_blocks", "--num-episodes", "1")
     with pytest.raises(SystemExit, match="L3"):
@@ -157,6 +167,11 @@ def test_bad_input(tmp_path, sweep_dir):
         _gen(tmp_path, "--task", SWEEP, "--views", "side", "--num-episodes", "1")
     with pytest.raises(SystemExit, match="range"):
         _gen(tmp_path, "--task", SWEEP, "--size", "99", "--num-episodes", "1")
+    with pytest.raises(SystemExit, match="twice"):
+        _gen(tmp_path, "--task", SWEEP, "--size", "2", "default", "2", "--num-episodes", "1")
+    with pytest.raises(SystemExit):
+        _gen(tmp_path, "--task", SWEEP, "--size", "two", "--num-episodes", "1")
+    assert "an integer or 'default'" in capsys.readouterr().err
     # a directory of another task, or of another image format, is refused with the reason
     with pytest.raises(SystemExit, match="task="):
         _gen(sweep_dir, "--task", "rearrange", "--num-episodes", "1")
