@@ -448,14 +448,14 @@ def main(argv=None) -> dict:
         out.mkdir(parents=True, exist_ok=True)
         for tmp in out.glob("*.tmp"):  # left by an interrupted run
             tmp.unlink()
-        skipped = 0
+        already = 0
         for size, size_seeds in seeds.items():
             done = attempted.get((level, size), set())
             todo = [s for s in size_seeds if s not in done]
-            skipped += len(size_seeds) - len(todo)
+            already += len(size_seeds) - len(todo)
             for i in range(0, len(todo), args.chunk_size):
                 chunks.append(Chunk(setting, level, size, tuple(todo[i:i + args.chunk_size]), str(out)))
-        dirs[task_id] = (out, skipped)
+        dirs[task_id] = (out, already)
 
     total = sum(len(c.seeds) for c in chunks)
     skipped = sum(n for _, n in dirs.values())
