@@ -4,11 +4,13 @@
     python -m cotd_maniskill.bench reach        # IK reachability over the workspace grid
     python -m cotd_maniskill.bench dataset      # KeyframeDataset memory and speed, 1x vs 20x episodes
     python -m cotd_maniskill.bench gen_demos    # demonstrations per minute, with / without images
+    python -m cotd_maniskill.bench resets       # a task's reconfiguring reset, with and without the freeze
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
@@ -38,7 +40,7 @@ from cotd_maniskill.primitives import (
     push_stroke,
     top_down_pose,
 )
-from cotd_maniskill.tabletop_env import ObjectSpec  # importing it registers CotdTabletop-v1
+from cotd_maniskill.tabletop_env import ObjectSpec, TabletopEnv  # importing it registers CotdTabletop-v1
 from cotd_maniskill.workspace import TRANSIT_HEIGHT, WORKSPACE
 from tasks import check_task_id
 
@@ -276,6 +278,31 @@ def bench_gen_demos(tasks: list[str], episodes: int, workers: int, obs_res: int)
     return rows
 
 
+def bench_resets(tasks: list[str], n: int) -> list[dict]:
+    """Median seconds of a task's reset (every reset reconfigures: a new scene), each task's env
+    built twice in this process: with `TabletopEnv._clear`'s freeze, and with ManiSkill's full
+    garbage collection at every reset (the freeze held off). One oracle primitive between resets."""
+    from tasks.oracle import make_task_env
+
+    rows = []
+    for task in map(check_task_id, tasks):
+        row = {"task": task}
+        for setting in ("freeze", "full collection"):
+            gc.unfreeze()
+            TabletopEnv._frozen = setting != "freeze"  # "already frozen": no freeze happens
+            env = make_task_env(task, camera_size=64)
+            times = []
+            for seed in range(n + 1):
+                t = time.perf_counter()
+                env.reset(seed=seed)
+                times.append(time.perf_counter() - t)
+                env.step(env.unwrapped.oracle_action())
+            env.close()
+            row[setting] = statistics.median(times[1:])
+        rows.append(row)
+    return rows
+
+
 def print_gen_demos_table(rows: list[dict], workers: int, episodes: int, obs_res: int) -> None:
     print(f"\ngen_demos, {episodes} episodes per task, --workers {workers}, both views {obs_res} px rgb + segmentation")
     print(f"{'task':28s} {'eps/min':>8s} {'steady':>8s} {'no-img':>8s} {'steady':>8s} {'img cost':>9s} "
@@ -310,7 +337,16 @@ def main(argv=None):
     g.add_argument("--episodes", type=int, default=40, help="seeds per task and image setting")
     g.add_argument("--workers", type=int, default=2)
     g.add_argument("--obs-res", type=int, default=128)
+    rs = sub.add_parser("resets", help="median seconds of a task's reset, with and without the freeze")
+    rs.add_argument("--tasks", nargs="*", default=["reasoning", "rearrange", "constraints"])
+    rs.add_argument("-n", type=int, default=10, help="resets per task and setting")
     args = parser.parse_args(argv)
+    if args.what == "resets":
+        print(f"{'task':28s} {'freeze':>8s} {'full gc':>8s}  ratio   (median s of {args.n} resets)")
+        for r in bench_resets(args.tasks, args.n):
+            f, g = r["freeze"], r["full collection"]
+            print(f"{r['task']:28s} {f:8.3f} {g:8.3f}  {g / f:5.1f}x")
+        return
     if args.what == "gen_demos":
         rows = bench_gen_demos(args.tasks, args.episodes, args.workers, args.obs_res)
         print_gen_demos_table(rows, args.workers, args.episodes, args.obs_res)

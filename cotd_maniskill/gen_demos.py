@@ -21,7 +21,6 @@ Between keyframes the simulation runs state-only; images are rendered only for w
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import multiprocessing as mp
 import os
@@ -255,10 +254,6 @@ def _env_for(chunk: Chunk):
     if key not in envs:
         _close_envs()
         envs = _WORKER["envs"] = {key: make_recording_env(*key)}
-        # ManiSkill runs gc.collect() at every reconfiguring reset (each episode here): with
-        # torch, sapien and the first scene frozen out of the collector's sight it costs
-        # ~0.04 s instead of ~0.25 s per reset
-        gc.freeze()
     return envs[key]
 
 

@@ -701,11 +701,11 @@ class PrimitiveActionWrapper(gym.Wrapper):
         return getattr(self.env.unwrapped, "max_primitives", None)
 
     def reset(self, **kwargs):
+        # A reconfiguring reset rebuilds the robot, and the env frees the old scene only if
+        # nothing holds on to it (see TabletopEnv._clear): the executor is built anew.
+        self.executor = None
         obs, info = self.env.reset(**kwargs)
-        # A reconfiguring reset rebuilds the robot: the executor must follow it.
-        if self.executor is None or self.executor.robot is not self.env.unwrapped.agent.robot:
-            self.executor = PrimitiveExecutor(self.env)
-        self.executor.gripper = GRIPPER_OPEN
+        self.executor = PrimitiveExecutor(self.env)
         self.primitive_count = 0
         return obs, info
 

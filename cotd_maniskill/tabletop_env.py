@@ -3,8 +3,10 @@ workspace in front of it, a `front` and a `top` camera, and objects from the ass
 
 from __future__ import annotations
 
+import gc
+import weakref
 from dataclasses import dataclass
-from typing import Sequence
+from typing import ClassVar, Sequence
 
 import numpy as np
 import sapien
@@ -94,6 +96,13 @@ class TabletopEnv(BaseEnv):
 
     SUPPORTED_ROBOTS = ["panda", "panda_spatula", "panda_stick"]
     agent: Panda | PandaSpatula | PandaStick
+    #: Attributes that hold the current scene's actors (each class names its own; they add up
+    #: along the class hierarchy). They are dropped when the scene is cleared, so that nothing
+    #: keeps the old scene alive (see `_clear`).
+    SCENE_ATTRIBUTES: ClassVar[tuple[str, ...]] = ("table_scene", "workspace_mat", "scene_objects",
+                                                   "segmentation_id_map")
+    #: Whether a clear has frozen this process's objects since an env was last closed (see `_clear`).
+    _frozen: ClassVar[bool] = False
 
     def __init__(
         self,
@@ -154,6 +163,35 @@ class TabletopEnv(BaseEnv):
     def _default_human_render_camera_configs(self):
         pose = sapien_utils.look_at(eye=[0.45, 0.55, 0.6], target=[-0.1, 0.0, 0.05])
         return CameraConfig("render_camera", pose, width=384, height=384, fov=1.0, near=0.01, far=10)
+
+    # ------------------------------------------------------------------ clearing
+    @classmethod
+    def scene_attributes(cls) -> tuple[str, ...]:
+        """`SCENE_ATTRIBUTES` of this class and of every class it derives from."""
+        names = [n for c in reversed(cls.__mro__) for n in vars(c).get("SCENE_ATTRIBUTES", ())]
+        return tuple(dict.fromkeys(names))
+
+    def _clear(self):
+        """ManiSkill's clear (which drops the scene and runs a full garbage collection), made cheap.
+
+        Tasks reconfigure at every reset, and that full collection walks every object of the
+        process (torch, the policy, ...): it was 70 % of a reset. So once this env's old scene is
+        gone, what is still alive is taken as long-lived: `gc.freeze()` moves it out of the
+        collector's sight, and later clears walk only what was made since (the scenes among it).
+        One freeze until an env is closed (`close` gives the frozen objects back), so the scene of
+        another open env is frozen at most once in that time."""
+        scene = weakref.ref(self.scene) if getattr(self, "scene", None) is not None else None
+        for name in self.scene_attributes():
+            self.__dict__.pop(name, None)
+        super()._clear()
+        if not TabletopEnv._frozen and (scene is None or scene() is None):
+            gc.freeze()
+            TabletopEnv._frozen = True
+
+    def close(self):
+        super().close()
+        gc.unfreeze()
+        TabletopEnv._frozen = False
 
     # ------------------------------------------------------------------ scene
     def _load_agent(self, options: dict):

@@ -26,7 +26,6 @@ env (and agent), at one torch thread each.
 
 from __future__ import annotations
 
-import gc
 import json
 import multiprocessing as mp
 import time
@@ -177,7 +176,6 @@ def _episode_job(spec: PolicySpec, setting: EvalSetting, seed: int) -> dict[str,
         if WORKER.get("key") != key:
             close_worker()
             env = setting.make_env()
-            gc.freeze()  # ManiSkill collects garbage at every reconfiguring reset: keep the long-lived objects out
             WORKER.update(key=key, env=env, agent=make_agent(spec, setting.make_env))
         return run_episode(WORKER["env"], WORKER["agent"], spec, setting, seed)
     except Exception as err:  # recorded, not fatal: the run goes on with a fresh env

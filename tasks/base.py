@@ -111,6 +111,13 @@ class LongHorizonTask(TabletopEnv):
         kwargs.setdefault("objects", ())
         super().__init__(*args, robot_uids=robot, reconfiguration_freq=reconfiguration_freq, **kwargs)
 
+    def _clear(self):
+        # an oracle's caches of the scene (its `SCENE_ATTRIBUTES`) go with it, see TabletopEnv._clear
+        oracle = getattr(self, "oracle", None)
+        for name in getattr(oracle, "SCENE_ATTRIBUTES", ()):
+            setattr(oracle, name, None)
+        super()._clear()
+
     # ------------------------------------------------------------------ size
     @classmethod
     def max_size_that_fits(cls) -> int:

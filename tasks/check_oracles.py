@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import gc
 import json
 import multiprocessing as mp
 import os
@@ -38,7 +37,6 @@ def _run_one(job):
             env.close()
         cache.clear()
         cache[key] = make_task_env(task_id, level=level, size=size, camera_size=64)
-        gc.freeze()  # ManiSkill's gc.collect() at every reconfiguring reset: 0.25 s -> 0.04 s
     from tasks.oracle import run_oracle
 
     env = cache[key]

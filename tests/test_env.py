@@ -1,14 +1,17 @@
 """The tabletop world (`CotdTabletop-v1`): rendering, segmentation, hiding the robot, seeding,
-input validation, the no-Vulkan message and the reachability of the workspace.
+input validation, the no-Vulkan message, the reachability of the workspace and how a scene is
+cleared.
 
 Two envs are built for the module: 64 px with the robot hidden (the default) and 96 px with
 the robot shown."""
 
 from __future__ import annotations
 
+import gc
 import os
 import subprocess
 import sys
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +19,10 @@ import pytest
 import torch
 
 from cotd_maniskill.primitives import MotionPlanner, top_down_pose
-from cotd_maniskill.tabletop_env import DEFAULT_OBJECTS, VIEWS, ObjectSpec
+from cotd_maniskill.tabletop_env import DEFAULT_OBJECTS, VIEWS, ObjectSpec, TabletopEnv
 from cotd_maniskill.workspace import TRANSIT_HEIGHT, WORKSPACE
+
+from conftest import tabletop
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -212,3 +217,34 @@ def test_workspace_corners_reachable_top_down(env64):
 def test_a_machine_without_cuda_asks_for_the_cpu_renderer_and_is_not_warned(env64):
     """ManiSkill's default CUDA renderer falls back to the CPU with a warning on every env here."""
     assert env64.unwrapped.backend.render_backend == "sapien_cpu"
+
+
+# --------------------------------------------------------------------------------------------- #
+# clearing a scene
+# --------------------------------------------------------------------------------------------- #
+def test_a_clear_freezes_what_outlives_the_old_scene_once_and_close_gives_it_back(monkeypatch):
+    """Once an env's old scene is gone, what is alive is frozen out of the collector's sight,
+    once until an env is closed (a second env's scene is not frozen again at each clear);
+    closing an env unfreezes it all. Scenes are freed at every reconfiguring reset."""
+    gc.unfreeze()
+    monkeypatch.setattr(TabletopEnv, "_frozen", False)
+    env = tabletop(primitives=True)
+    other = None
+    try:
+        frozen = gc.get_freeze_count()
+        assert frozen > 0  # at the construction's clear: no scene yet
+        other = tabletop()
+        for seed in range(2):
+            old = weakref.ref(env.unwrapped.scene)
+            env.reset(seed=seed, options={"reconfigure": True})
+            assert old() is None, "the old scene outlived a reconfiguring reset"
+            assert gc.get_freeze_count() <= frozen  # nothing more frozen: other's scene stays in sight
+        other.close()
+        assert gc.get_freeze_count() == 0
+        env.reset(seed=2, options={"reconfigure": True})
+        assert gc.get_freeze_count() > 0  # frozen again, with the old scene gone
+    finally:
+        for e in (other, env):
+            if e is not None:
+                e.close()
+    assert gc.get_freeze_count() == 0

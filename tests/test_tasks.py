@@ -10,6 +10,7 @@ level).
 from __future__ import annotations
 
 import json
+import weakref
 
 import numpy as np
 import pytest
@@ -156,6 +157,19 @@ def test_state_round_trip_after_one_primitive(task_env):
         if bool(info["success"][0]):
             break
     assert bool(info["success"][0]), f"{task_id}: the oracle did not finish from a restored state"
+
+
+def test_a_reset_frees_the_previous_scene(task_env):
+    """Nothing outside the scene keeps it alive once a primitive has run: the actors a task
+    keeps are in its `SCENE_ATTRIBUTES` (its oracle's, in the oracle's)."""
+    task_id, env = task_env
+    base = env.unwrapped
+    env.reset(seed=3)
+    env.step(base.oracle_action())
+    old = weakref.ref(base.scene)
+    env.reset(seed=4)
+    assert old() is None, (f"{task_id}: the previous scene outlived the reset; name the attributes that "
+                           f"hold its actors in the task's (or its oracle's) SCENE_ATTRIBUTES")
 
 
 # --------------------------------------------------------------------------------------------- #

@@ -126,6 +126,7 @@ class DeskInstructionChainEnv(LongHorizonTask):
 
     TASK_ID = "DeskInstructionChain-v1"
     ROBOT = "panda"
+    SCENE_ATTRIBUTES = ("desk", "fixtures")
     SIZE_NAME = "chain_length"
     SIZE_RANGE = (1, len(CATEGORIES))
     PROMPT_TEMPLATE = "Open the drawer, then put {block_a} in the drawer."  # an example: chains vary

@@ -180,6 +180,7 @@ class PickInOrderThenRestoreEnv(LongHorizonTask):
 
     TASK_ID = "PickInOrderThenRestore-v1"
     ROBOT = "panda"
+    SCENE_ATTRIBUTES = ("_obj",)
     SIZE_NAME = "num_target_containers"
     SIZE_RANGE = (1, 8)
     PROMPT_TEMPLATE = prompt_template(DEFAULT_NUM_TARGETS)

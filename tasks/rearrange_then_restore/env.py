@@ -257,6 +257,7 @@ class RearrangeThenRestoreEnv(LongHorizonTask):
 
     TASK_ID = "RearrangeThenRestore-v1"
     ROBOT = "panda"
+    SCENE_ATTRIBUTES = ("_actors",)
     SIZE_NAME = "num_targets"
     SIZE_RANGE = (1, 16)
     PROMPT_TEMPLATE = PROMPT_TEMPLATE

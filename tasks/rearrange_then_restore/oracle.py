@@ -135,6 +135,9 @@ def world_grasps(shape: str, xy, yaw: float) -> list[tuple[float, float, float, 
 class RearrangeOracle:
     """The closed-loop oracle of one env (privileged state); it remembers the tries of each move."""
 
+    #: Cleared with the env's scene (see `LongHorizonTask._clear`): the dry executor holds its robot.
+    SCENE_ATTRIBUTES = ("_dry_executor",)
+
     def __init__(self, env):
         self.env = env
         self._dry_executor = None  # plans the oracle's primitives ahead (see `_plans_exist`)

@@ -141,6 +141,7 @@ class SweepWithoutExceeding(LongHorizonTask):
 
     TASK_ID = "SweepWithoutExceeding-v1"
     ROBOT = "panda_spatula"
+    SCENE_ATTRIBUTES = ("_block_actors",)
     SIZE_NAME = "num_blocks"
     SIZE_RANGE = (1, 8)
     PROMPT_TEMPLATE = PROMPT_TEMPLATE
