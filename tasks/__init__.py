@@ -7,7 +7,8 @@ import importlib
 import cotd_maniskill.tabletop_env  # noqa: F401  (registers the base world)
 from tasks.base import LongHorizonTask
 
-# One module per task; add a new task's module here and the test sweep picks it up.
+# One module per task; add a new task's module here and the test sweep picks it up (a task that
+# keeps actors in attributes names them in its SCENE_ATTRIBUTES, see TabletopEnv._clear).
 TASK_MODULES = ("rearrange_then_restore", "pick_in_order_then_restore", "sweep_without_exceeding",
                 "desk_instruction_chain")
 
