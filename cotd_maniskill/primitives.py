@@ -13,6 +13,7 @@ every low-level action. `PrimitiveActionWrapper` makes one `env.step` one primit
 from __future__ import annotations
 
 import enum
+import logging
 from dataclasses import asdict, dataclass, field
 
 import gymnasium as gym
@@ -164,7 +165,7 @@ class MotionPlanner:
         start = self.qpos() if start_qpos is None else np.asarray(start_qpos, dtype=np.float64)
         dt = self.base_env.control_timestep / slowdown
         try:
-            result = self.planner.plan_screw(pose, start, time_step=dt, wrt_world=True)
+            result = self.plan_screw(pose, start, dt)
         except RuntimeError as err:  # mplib's time parameterisation of a (near) zero-length screw
             if "parameterize" not in str(err):
                 raise
@@ -177,6 +178,17 @@ class MotionPlanner:
         timed = self.planner.TOPP(path, step=dt)[1]
         # a move to where the TCP already is has an empty time parameterisation: stay put
         return timed if len(timed) else start[self.arm_idx][None]
+
+    def plan_screw(self, pose: np.ndarray, start: np.ndarray, dt: float) -> dict:
+        """mplib's screw motion plan (world frame), without the console handler mplib 0.1.1 adds
+        to toppra's logger at every successful plan (`toppra.setup_logging`): thousands over a
+        run, each toppra message then printed once per handler."""
+        logger = logging.getLogger("toppra")
+        handlers = list(logger.handlers)
+        try:
+            return self.planner.plan_screw(pose, start, time_step=dt, wrt_world=True)
+        finally:
+            logger.handlers[:] = handlers
 
     def _land(self, path: np.ndarray, pose: np.ndarray, start: np.ndarray, dt: float,
               max_gap: float = 0.3, speed: float = 1.0) -> np.ndarray:

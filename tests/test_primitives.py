@@ -5,6 +5,8 @@ Envs are built once for the module; every test resets with its own seeds."""
 
 from __future__ import annotations
 
+import logging
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -70,6 +72,11 @@ def block_runs(block_env):
         runs.append({"seed": seed, "info": info, "target": xy1, "error": np.linalg.norm(object_xy(block) - xy1),
                      "z": float(block.pose.p[0, 2])})
     return runs
+
+
+def test_planning_leaves_the_loggers_as_they_were(block_runs):
+    """mplib adds a console handler to toppra's logger at every plan; the planner takes it off."""
+    assert len(logging.getLogger("toppra").handlers) <= 1  # toppra's own NullHandler
 
 
 def test_pick_place_block_within_1cm(block_runs):

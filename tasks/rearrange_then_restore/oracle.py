@@ -349,7 +349,7 @@ class RearrangeOracle:
         dt = self.env.control_timestep
         for xyz, yaw, transit in waypoints(*chosen):
             pose = P.top_down_pose(xyz, yaw)
-            result = m.planner.plan_screw(pose, q, time_step=dt, wrt_world=True)
+            result = m.plan_screw(pose, q, dt)
             if result["status"] == "Success":
                 path = m._land(result["position"], pose, q, dt)
             else:
