@@ -22,8 +22,6 @@ from cotd_maniskill.primitives import MotionPlanner, top_down_pose
 from cotd_maniskill.tabletop_env import DEFAULT_OBJECTS, VIEWS, ObjectSpec, TabletopEnv
 from cotd_maniskill.workspace import TRANSIT_HEIGHT, WORKSPACE
 
-from conftest import tabletop
-
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -222,18 +220,18 @@ def test_a_machine_without_cuda_asks_for_the_cpu_renderer_and_is_not_warned(env6
 # --------------------------------------------------------------------------------------------- #
 # clearing a scene
 # --------------------------------------------------------------------------------------------- #
-def test_a_clear_freezes_what_outlives_the_old_scene_once_and_close_gives_it_back(monkeypatch):
+def test_a_clear_freezes_what_outlives_the_old_scene_once_and_close_gives_it_back(make_tabletop, monkeypatch):
     """Once an env's old scene is gone, what is alive is frozen out of the collector's sight,
     once until an env is closed (a second env's scene is not frozen again at each clear);
     closing an env unfreezes it all. Scenes are freed at every reconfiguring reset."""
     gc.unfreeze()
     monkeypatch.setattr(TabletopEnv, "_frozen", False)
-    env = tabletop(primitives=True)
+    env = make_tabletop(primitives=True)
     other = None
     try:
         frozen = gc.get_freeze_count()
         assert frozen > 0  # at the construction's clear: no scene yet
-        other = tabletop()
+        other = make_tabletop()
         for seed in range(2):
             old = weakref.ref(env.unwrapped.scene)
             env.reset(seed=seed, options={"reconfigure": True})
