@@ -32,8 +32,8 @@ from safetensors.torch import load_model, save_model
 from agents.config import (PART_CONFIGS, AlignmentConfig, ConfigBase, MaskDecoderConfig, ProgressHeadConfig,
                            check_embed_dims)
 from agents.encoder import MultimodalEncoder
-from agents.grounding import (GroundingNet, frame_phases, grounding_targets, move_phases, moves_by_step, prompt_slots,
-                              unordered_next_moves)
+from agents.grounding import (GroundingNet, frame_phases, grounding_targets, move_phases, moves_by_step, pointer_coverage,
+                              prompt_slots, unordered_next_moves)
 from agents.top_view_maps import recolour_objects
 from agents.layers import CrossAttentionBlock, SelfAttentionBlock, concat_packed, last_token, pack, mlp
 from cotd_maniskill.residual import RESIDUAL_THRESHOLD, residual_mask
@@ -348,8 +348,12 @@ class AlignmentModel(nn.Module):
             for row, m in enumerate(moves):
                 for before, _ in m.values():
                     choices[row] |= before
+        # logged at every weight (a diagnostic: is it the pointer that fails?), trained with pointer_loss_weight
+        coverage = pointer_coverage(torch.cat([t["seg_prev"][:, v], t["seg_cur"][:, v]]), t["seg0"][:, v], slots,
+                                    source, destination)
         loss, info = g.loss(out, source, destination, valid, torch.cat([torch.zeros_like(t["is_last"]), t["is_last"]]),
-                            source_choices=choices if g.cfg.source_any_unplaced else None, next_phase=next_phase)
+                            source_choices=choices if g.cfg.source_any_unplaced else None, next_phase=next_phase,
+                            pointer_coverage=coverage)
         if moves is not None and not teacher_forced and valid.any():
             info["step_hit"] = chosen_step_hit(out, torch.cat([t["seg_prev"][:, v], t["seg_cur"][:, v]]), moves, valid)
         return loss, info

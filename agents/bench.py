@@ -156,7 +156,7 @@ def bench_grounding(run: Path, data: list[str], samples: int | None, threads: in
     policy = CoTDiffusionPolicy.from_pretrained(trained_policy_dir(run)).eval()
     if policy.alignment.grounding is None:
         raise SystemExit(f"{run}: its policy has no grounding module (grounding.enabled=false)")
-    keys = ("x0", "x_prev", "x_cur", "seg_prev", "seg_cur", "seg_next", "step", "is_last")
+    keys = ("x0", "seg0", "x_prev", "x_cur", "seg_prev", "seg_cur", "seg_next", "step", "is_last")
     out = {}
     for path in data:
         dataset = KeyframeDataset(path)
@@ -186,6 +186,9 @@ def print_grounding_table(run: Path, results: dict[str, dict[str, float]]) -> No
             print(f"{'':32s} {'':7s} {100 * r['source_demo_hit']:6.0f}% (source: the demonstrated object)")
         if "phase_acc" in r:
             print(f"{'':32s} {'':7s} {100 * r['phase_acc']:6.0f}% (phase: the next step's phase, grounding.progress=phase)")
+        if "pointer_destination_hit" in r:
+            print(f"{'':32s} {'':7s} {100 * r.get('pointer_source_hit', float('nan')):6.0f}% "
+                  f"{100 * r['pointer_destination_hit']:6.0f}% (pointer: its most read prior covers the target)")
         if "step_hit" in r:
             print(f"{'':32s} {'':7s} {100 * r['step_hit']:6.0f}% (step: the source on an object the demonstration "
                   f"moves in the rest of the phase, the destination where that object lands)")

@@ -455,7 +455,12 @@ class GroundingConfig(ConfigBase):
     whether the chain is past its first phase (`grounding.move_phases`; the demonstrations' in
     training, at test time latched from the module's own `phase` output, which predicts the
     phase of the next move), the same at every horizon; `phase_loss_weight` weighs that
-    output's loss. Measured:
+    output's loss. `pointer_loss_weight`: the context's pointer (which prior maps feed the maps'
+    U-Net for the source and for the destination) is trained by cross-entropy against the
+    priors that cover the demonstrated target (`grounding.pointer_coverage`, from the
+    segmentation ids the demos store: in pick-in-order, container k at step k, the object's
+    own start at the restore); 0 leaves the pointer to the maps' loss alone, and its hit is
+    logged at every weight (`grounding_pointer_*_hit`). Measured:
     docs/results.md#grounding-maps, #rearrange-the-destination-conditioned-on-the-source,
     #rearrange-any-unplaced-object-as-the-next-source and
     #a-drawn-draft-of-the-subgoal-from-the-grounding-maps."""
@@ -474,6 +479,7 @@ class GroundingConfig(ConfigBase):
     done_loss_weight: float = 1.0
     progress: str = "count"
     phase_loss_weight: float = 1.0
+    pointer_loss_weight: float = 0.0
     min_changed_pixels: int = 2
     destination_from_source: bool = False
     source_any_unplaced: bool = False
@@ -492,7 +498,7 @@ class GroundingConfig(ConfigBase):
         if self.top_view_index < 0:
             self._fail("top_view_index", f"must be >= 0, got {self.top_view_index}")
         self._one_of("progress", GROUNDING_PROGRESS)
-        for name in ("map_loss_weight", "done_loss_weight", "phase_loss_weight"):
+        for name in ("map_loss_weight", "done_loss_weight", "phase_loss_weight", "pointer_loss_weight"):
             if getattr(self, name) < 0:
                 self._fail(name, f"must be >= 0, got {getattr(self, name)!r}")
         if not 0.0 <= self.object_colour_augment <= 1.0:

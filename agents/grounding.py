@@ -323,7 +323,8 @@ class GroundingNet(nn.Module):
         bool, the demonstrated source pixels: with `destination_from_source` the destination is
         read from it where it has pixels (teacher forcing in training), else from the predicted
         source map. `phase` (S B,): with `progress="phase"`, the phase of the step that led to
-        each x (`frame_phases`); the output's "phase" logit is then that of the next step."""
+        each x (`frame_phases`); the output's "phase" logit is then that of the next step. "pointer"
+        (S B, 2, 3A): the log-softmax over the prior maps read for the source and the destination."""
         x0, x = self.top(x0), self.top(x)
         b = x0.shape[0]
         if slots.filled.shape[0] != b or x.shape[0] % b or subgoals.shape != (x.shape[0],):
@@ -335,14 +336,15 @@ class GroundingNet(nn.Module):
         prompt = torch.cat([self.words(slots.words, slots.offsets), slots.filled.float(), slots.scene.float()], 1)
         context = self.context(torch.cat([prompt.repeat(streams, 1), self.steps(steps)], dim=1))
         x0 = x0.repeat(streams, 1, 1, 1)
-        pointed = torch.einsum("bkp,bphw->bkhw", self.pointer(context).view(-1, 2, priors.shape[1]).softmax(-1), priors)
+        pointer = self.pointer(context).view(-1, 2, priors.shape[1]).log_softmax(-1)
+        pointed = torch.einsum("bkp,bphw->bkhw", pointer.exp(), priors)
         h, w = x.shape[-2:]
         xi, x0i = _image(x), _image(x0)
         trunk = self.trunk(torch.cat([x0i, xi, xi - x0i, priors, pointed,
                                       self.context_planes(context)[:, :, None, None].expand(-1, -1, h, w)], dim=1))
         maps = self.maps_out(trunk)
         pooled = torch.cat([trunk.mean((2, 3)), trunk.amax((2, 3)), context], dim=1)
-        out = {"source": maps[:, 0], "destination": maps[:, 1], "done": self.done_out(pooled)[:, 0]}
+        out = {"source": maps[:, 0], "destination": maps[:, 1], "done": self.done_out(pooled)[:, 0], "pointer": pointer}
         if self.cfg.progress == "phase":
             out["phase"] = self.phase_out(pooled)[:, 0]
         if self.cfg.destination_from_source:
@@ -360,7 +362,8 @@ class GroundingNet(nn.Module):
 
     def loss(self, out: dict, source: torch.Tensor, destination: torch.Tensor, valid: torch.Tensor,
              done: torch.Tensor, source_choices: torch.Tensor | None = None,
-             next_phase: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+             next_phase: torch.Tensor | None = None, pointer_coverage: torch.Tensor | None = None
+             ) -> tuple[torch.Tensor, dict[str, float]]:
         """Cross-entropy of each map's softmax over the pixels against the uniform distribution
         over the target pixels (samples with a `valid` target only), BCE on done (and, with
         `progress="phase"`, on the next step's phase `next_phase` (B,) 0 / 1). With
@@ -369,7 +372,10 @@ class GroundingNet(nn.Module):
         settle on any one of them. The info's `*_hit` is the share of valid samples whose most
         likely pixel is a target pixel (with choices, `source_demo_hit` that of the demonstrated
         source), `*_chance` that of a pixel drawn at random (the targets' mean area share),
-        `*_excess` the loss above its floor (0: the map is the target)."""
+        `*_excess` the loss above its floor (0: the map is the target). With `pointer_coverage`
+        (B, 2, 3A; `pointer_coverage`), `pointer_*_hit` is the share of samples whose most pointed
+        prior covers the target, and `pointer_loss_weight` weighs the cross-entropy of the pointer
+        against the coverage, normalised (samples whose target no prior covers are left out)."""
         cfg = self.cfg
         info: dict[str, float] = {}
         map_loss = out["source"].new_zeros(())
@@ -393,10 +399,22 @@ class GroundingNet(nn.Module):
             info[f"{name}_loss"], info[f"{name}_hit"] = ce.item(), hit
             info[f"{name}_excess"] = ce.item() - floor
             info[f"{name}_chance"] = t.mean().item()
+        pointer_loss = map_loss.new_zeros(())
+        if pointer_coverage is not None:
+            for k, name in enumerate(("source", "destination")):
+                cover, log_q = pointer_coverage[:, k][valid], out["pointer"][:, k][valid]
+                has = cover.sum(1) > 0
+                if not has.any():
+                    continue
+                cover, log_q = cover[has], log_q[has]
+                ce = -(cover / cover.sum(1, keepdim=True) * log_q).sum(1).mean()
+                pointer_loss = pointer_loss + ce
+                info[f"pointer_{name}_loss"] = ce.item()
+                info[f"pointer_{name}_hit"] = (cover.gather(1, log_q.argmax(1, keepdim=True)) > 0).float().mean().item()
         done_loss = F.binary_cross_entropy_with_logits(out["done"], done.float())
         info["done_loss"] = done_loss.item()
         info["done_acc"] = ((out["done"] > 0) == done.bool()).float().mean().item()
-        loss = cfg.map_loss_weight * map_loss + cfg.done_loss_weight * done_loss
+        loss = cfg.map_loss_weight * map_loss + cfg.done_loss_weight * done_loss + cfg.pointer_loss_weight * pointer_loss
         if "phase" in out:
             if next_phase is None:
                 raise ValueError("grounding.progress='phase': the loss needs each sample's next phase")
@@ -405,6 +423,35 @@ class GroundingNet(nn.Module):
             info["phase_acc"] = ((out["phase"] > 0) == next_phase.bool()).float().mean().item()
             loss = loss + cfg.phase_loss_weight * phase_loss
         return loss, info
+
+
+def pointer_coverage(seg_x: torch.Tensor, seg_x0: torch.Tensor, slots: PromptSlots, source: torch.Tensor,
+                     destination: torch.Tensor) -> torch.Tensor:
+    """What the pointer should read, from the segmentations (`grounding.pointer_loss_weight`):
+    (S B, 2, 3A) the share of the source's and of the destination's pixels (S B, H, W) that each
+    prior map's ideal covers, in the priors' order: prompt image j's objects in x (`seg_x`, S B
+    top views), its objects in x_0 (`seg_x0`, B), and its own object mask where it is a scene
+    image (a prompt image's objects are the scene ids its `seg` shows under its `mask`). In
+    pick-in-order the destination of step k lies on container k in x, and the restore's on
+    the object itself in x_0."""
+    b, a = slots.filled.shape
+    streams = seg_x.shape[0] // b
+    ideal = torch.zeros(seg_x.shape[0], 3 * a, *seg_x.shape[-2:], dtype=torch.bool, device=seg_x.device)
+    for i in range(b):
+        for j in range(a):
+            if not slots.filled[i, j]:
+                continue
+            ids = slots.seg[i, j][slots.mask[i, j]].unique().to(seg_x.device)
+            in_x0 = torch.isin(seg_x0[i], ids)
+            for s in range(streams):
+                r = s * b + i
+                ideal[r, j] = torch.isin(seg_x[r], ids)
+                ideal[r, a + j] = in_x0
+                if slots.scene[i, j]:
+                    ideal[r, 2 * a + j] = slots.mask[i, j].to(seg_x.device)
+    targets = torch.stack([source, destination], dim=1).to(torch.float32)
+    covered = torch.einsum("rthw,rphw->rtp", targets, ideal.to(torch.float32))
+    return covered / targets.flatten(2).sum(-1).clamp_min(1.0)[..., None]
 
 
 def planner_maps(out: dict) -> torch.Tensor:
@@ -417,5 +464,5 @@ def planner_maps(out: dict) -> torch.Tensor:
     return torch.stack(maps, dim=1)
 
 
-__all__ = ["GroundingNet", "PromptSlots", "grounding_targets", "moved_objects", "planner_maps", "prompt_slots",
-           "unordered_next_moves"]
+__all__ = ["GroundingNet", "PromptSlots", "grounding_targets", "moved_objects", "planner_maps", "pointer_coverage",
+           "prompt_slots", "unordered_next_moves"]

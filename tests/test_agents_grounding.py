@@ -8,12 +8,12 @@ import torch
 
 from agents.alignment import AlignmentModel
 from agents.config import CoTDiffusionConfig
-from agents.grounding import (GroundingNet, frame_phases, grounding_targets, move_phases, moves_by_step, planner_maps,
-                              prompt_slots, unordered_next_moves)
+from agents.grounding import (GroundingNet, PromptSlots, frame_phases, grounding_targets, move_phases, moves_by_step,
+                              planner_maps, pointer_coverage, prompt_slots, unordered_next_moves)
 from agents.planner import forward_backward_batch
 from cotd_maniskill.dataset import KeyframeDataset, collate
 
-KEYS = ("x0", "x_prev", "x_cur", "seg_prev", "seg_cur", "seg_next", "step", "is_last")
+KEYS = ("x0", "seg0", "x_prev", "x_cur", "seg_prev", "seg_cur", "seg_next", "step", "is_last")
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -461,3 +461,42 @@ def test_object_colour_augment_recolours_each_object_alike_in_the_scene_and_in_i
         plain = policy.alignment.grounding_loss(batch, {k: batch[k] for k in KEYS})[1]
         again = policy.alignment.grounding_loss(batch, {k: batch[k] for k in KEYS})[1]
     assert plain == again
+
+
+def test_the_pointer_targets_are_the_priors_that_cover_what_moved():
+    a, size = 3, 8
+    seg = torch.zeros(a, size, size, dtype=torch.long)
+    mask = torch.zeros(a, size, size, dtype=torch.bool)
+    for j, key in enumerate((5, 7, 8)):  # slot 0 the object, slots 1-2 two containers (their scene ids)
+        seg[j, 2:4, 2:4], mask[j, 2:4, 2:4] = key, True
+    slots = PromptSlots(rgb=torch.zeros(1, a, 3, size, size, dtype=torch.uint8), mask=mask[None],
+                        filled=torch.tensor([[True, True, False]]), scene=torch.zeros(1, a, dtype=torch.bool),
+                        words=torch.zeros(0, dtype=torch.long), offsets=torch.zeros(1, dtype=torch.long), seg=seg[None])
+    seg_x0 = torch.zeros(1, size, size, dtype=torch.long)
+    seg_x0[0, 0:2, 0:2] = 5  # the object at its start
+    seg_x0[0, 4:8, 4:8] = 7  # container 1 (the empty slot 2's container 8 is not read)
+    seg_x = seg_x0.clone()
+    seg_x[0, 0:2, 0:2] = 0
+    seg_x[0, 5:7, 5:7] = 5  # x: the object moved into container 1
+    source = seg_x == 5
+    back = torch.zeros_like(source)
+    back[0, 0:2, 0:2] = True  # the restore: back where it started
+    into = torch.zeros_like(source)
+    into[0, 4:6, 4:6] = True  # a move onto container 1's floor
+    cover = pointer_coverage(torch.cat([seg_x, seg_x]), seg_x0, slots, torch.cat([source, source]),
+                             torch.cat([back, into]))
+    assert cover.shape == (2, 2, 3 * a)
+    assert cover[0, 0].tolist() == [1.0, 0, 0, 0, 1.0, 0, 0, 0, 0]  # the source: the object in x, on container 1
+    assert cover[0, 1].tolist() == [0, 0, 0, 1.0, 0, 0, 0, 0, 0]  # the restore lands on the object's start in x_0
+    assert cover[1, 1, 1] == 0.75 and cover[1, 1, a + 1] == 1.0  # container 1 in x (the object covers a pixel) and x_0
+    out = {"source": torch.zeros(2, size, size), "destination": torch.zeros(2, size, size), "done": torch.zeros(2),
+           "pointer": torch.full((2, 2, 3 * a), 1.0 / (3 * a)).log()}
+    target = torch.cat([source, source]), torch.cat([back, into])
+    g = GroundingNet(CoTDiffusionConfig.from_preset("cpu-tiny").grounding.replace(pointer_loss_weight=1.0))
+    loss, info = g.loss(out, *target, torch.ones(2, dtype=torch.bool), torch.zeros(2), pointer_coverage=cover)
+    assert info["pointer_destination_loss"] == pytest.approx(float(torch.log(torch.tensor(3.0 * a))))
+    assert 0 <= info["pointer_source_hit"] <= 1
+    out["pointer"] = torch.where(cover > 0, 0.0, -30.0).log_softmax(-1)
+    loss_right, info = g.loss(out, *target, torch.ones(2, dtype=torch.bool), torch.zeros(2), pointer_coverage=cover)
+    assert info["pointer_destination_hit"] == 1.0 and info["pointer_source_hit"] == 1.0
+    assert loss_right < loss
