@@ -462,6 +462,7 @@ class GroundingConfig(ConfigBase):
     own start at the restore); 0 leaves the pointer to the maps' loss alone, and its hit is
     logged at every weight (`grounding_pointer_*_hit`). Measured:
     docs/results.md#grounding-maps, #rearrange-the-destination-conditioned-on-the-source,
+    #pick-in-order-on-sizes-1-4-the-pointer-trained-on-the-stored-segmentation,
     #rearrange-any-unplaced-object-as-the-next-source and
     #a-drawn-draft-of-the-subgoal-from-the-grounding-maps."""
 

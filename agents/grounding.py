@@ -17,7 +17,9 @@ densely, where fully convolutional networks learn it from a few hundred samples:
    filled, and the number of subgoals drawn so far (0 for the first step: this is what tells
    the first step of a "... then restore" chain from its last, whose images are equal) give a
    context vector. A pointer reads it into a softmax over the prior maps, once for the source
-   and once for the destination (e.g. "the slot of container k" at step k).
+   and once for the destination (e.g. "the slot of container k" at step k). The priors that
+   cover the demonstrated target (`pointer_coverage`) are its target with
+   `pointer_loss_weight`, and its hit on them is logged at every weight.
 3. **Maps.** A U-Net over [x_0, x, x - x_0, the priors, the two pointed priors, the context
    broadcast over the pixels] gives the source and destination logits over the pixels and, from
    its pooled features and the context, whether the chain is done. With

@@ -84,7 +84,8 @@ def test_grounding_losses_fall_and_its_maps_beat_chance_on_the_tiny_set(dataset)
     assert info["done_acc"] == 1.0
     # the align stage logs the same checks
     _, align_info = model(batch)
-    assert {"grounding_source_hit", "grounding_destination_chance", "grounding_done_acc"} <= set(align_info)
+    assert {"grounding_source_hit", "grounding_destination_chance", "grounding_done_acc",
+            "grounding_pointer_destination_hit"} <= set(align_info)
 
 
 def test_any_unplaced_source_scores_the_set_of_valid_next_sources():
