@@ -375,9 +375,10 @@ class GroundingNet(nn.Module):
         likely pixel is a target pixel (with choices, `source_demo_hit` that of the demonstrated
         source), `*_chance` that of a pixel drawn at random (the targets' mean area share),
         `*_excess` the loss above its floor (0: the map is the target). With `pointer_coverage`
-        (B, 2, 3A; `pointer_coverage`), `pointer_*_hit` is the share of samples whose most pointed
-        prior covers the target, and `pointer_loss_weight` weighs the cross-entropy of the pointer
-        against the coverage, normalised (samples whose target no prior covers are left out)."""
+        (one row per row of `out`, 2, 3A; the function `pointer_coverage`), `pointer_*_hit` is
+        the share of samples whose most pointed prior covers the target, and
+        `pointer_loss_weight` weighs the cross-entropy of the pointer against the coverage,
+        normalised (samples whose target no prior covers are left out)."""
         cfg = self.cfg
         info: dict[str, float] = {}
         map_loss = out["source"].new_zeros(())
